@@ -1,0 +1,285 @@
+"""Object categories, colours and the primitive geometry that makes each piece of furniture recognisable.
+
+Every piece is modelled in a local frame: footprint centred on the origin, floor at z = 0, front facing +x.
+Builders return `Part`s (MuJoCo primitive geoms); the MJCF writer places and rotates them.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable
+from dataclasses import dataclass
+
+import numpy as np
+
+# ObjectNav's six HM3D categories come first; the rest serve open-vocabulary goals.
+OBJECTNAV_CATEGORIES = ("chair", "bed", "sofa", "toilet", "tv_monitor", "plant")
+EXTRA_CATEGORIES = (
+    "table", "refrigerator", "sink", "bookshelf", "lamp", "washing_machine", "microwave", "trash_bin",
+)
+CATEGORIES = OBJECTNAV_CATEGORIES + EXTRA_CATEGORIES
+
+# How instructions name a category; ovon's synonym split uses the second list.
+CATEGORY_NAMES = {
+    "chair": "chair", "bed": "bed", "sofa": "sofa", "toilet": "toilet", "tv_monitor": "TV",
+    "plant": "potted plant", "table": "table", "refrigerator": "refrigerator", "sink": "sink",
+    "bookshelf": "bookshelf", "lamp": "floor lamp", "washing_machine": "washing machine",
+    "microwave": "microwave", "trash_bin": "trash bin",
+}
+CATEGORY_SYNONYMS = {
+    "chair": ("seat", "armless chair"), "bed": ("mattress", "place to sleep"), "sofa": ("couch", "settee"),
+    "toilet": ("WC", "lavatory"), "tv_monitor": ("television", "screen"), "plant": ("houseplant", "flower pot"),
+    "table": ("desk", "dining table"), "refrigerator": ("fridge", "cooler"), "sink": ("washbasin", "basin"),
+    "bookshelf": ("bookcase", "shelf of books"), "lamp": ("standing light", "light"),
+    "washing_machine": ("washer", "laundry machine"), "microwave": ("microwave oven", "oven"),
+    "trash_bin": ("garbage can", "waste bin"),
+}
+
+COLORS: dict[str, tuple[float, float, float]] = {
+    "red": (0.78, 0.12, 0.12), "blue": (0.15, 0.30, 0.75), "green": (0.18, 0.55, 0.22),
+    "yellow": (0.92, 0.78, 0.15), "white": (0.92, 0.92, 0.90), "black": (0.10, 0.10, 0.11),
+    "gray": (0.50, 0.50, 0.52), "brown": (0.45, 0.28, 0.14), "orange": (0.92, 0.48, 0.10),
+    "purple": (0.45, 0.20, 0.60), "pink": (0.92, 0.55, 0.68), "beige": (0.82, 0.74, 0.58),
+}
+
+# Colours an instance of each category may take (first = most common); fixed parts keep their own colours.
+CATEGORY_COLORS = {
+    "chair": ("brown", "red", "blue", "black", "white", "green", "yellow"),
+    "bed": ("white", "blue", "beige", "gray", "pink", "green"),
+    "sofa": ("gray", "blue", "red", "brown", "green", "beige", "black"),
+    "toilet": ("white", "beige"),
+    "tv_monitor": ("black", "gray", "white"),
+    "plant": ("brown", "white", "orange", "gray", "blue"),  # the pot's colour
+    "table": ("brown", "white", "black", "beige"),
+    "refrigerator": ("white", "gray", "black", "red"),
+    "sink": ("white", "gray", "beige"),
+    "bookshelf": ("brown", "white", "black"),
+    "lamp": ("white", "yellow", "black", "red"),  # the shade's colour
+    "washing_machine": ("white", "gray"),
+    "microwave": ("black", "white", "gray", "red"),
+    "trash_bin": ("gray", "green", "blue", "black", "red"),
+}
+
+# Nominal footprint half-extents (x = depth front-to-back, y = width), metres, before per-instance scaling.
+FOOTPRINTS = {
+    "chair": (0.24, 0.24), "bed": (1.0, 0.75), "sofa": (0.45, 1.0), "toilet": (0.34, 0.22),
+    "tv_monitor": (0.24, 0.6), "plant": (0.22, 0.22), "table": (0.45, 0.7), "refrigerator": (0.36, 0.4),
+    "sink": (0.28, 0.4), "bookshelf": (0.2, 0.5), "lamp": (0.2, 0.2), "washing_machine": (0.32, 0.32),
+    "microwave": (0.3, 0.4), "trash_bin": (0.18, 0.18),
+}
+
+# Pieces that stand with their back to a wall (the rest may also stand free).
+AGAINST_WALL = {"bed", "sofa", "toilet", "tv_monitor", "refrigerator", "sink", "bookshelf",
+                "washing_machine", "microwave"}
+
+
+@dataclass(frozen=True)
+class Part:
+    """One MuJoCo primitive in the piece's local frame."""
+
+    kind: str  # box | cylinder | sphere | capsule | ellipsoid
+    size: tuple[float, ...]
+    pos: tuple[float, float, float]
+    rgb: tuple[float, float, float]
+    euler: tuple[float, float, float] = (0.0, 0.0, 0.0)
+
+
+def _shade(rgb: tuple[float, float, float], factor: float) -> tuple[float, float, float]:
+    return tuple(float(np.clip(c * factor, 0.0, 1.0)) for c in rgb)  # type: ignore[return-value]
+
+
+WOOD = (0.55, 0.38, 0.22)
+DARK = (0.08, 0.08, 0.09)
+METAL = (0.70, 0.70, 0.72)
+PORCELAIN = (0.95, 0.95, 0.96)
+LEAF = (0.15, 0.50, 0.18)
+
+
+def _legs(hx: float, hy: float, height: float, radius: float, rgb) -> list[Part]:
+    inset = radius * 1.5
+    return [Part("cylinder", (radius, height / 2), (sx * (hx - inset), sy * (hy - inset), height / 2), rgb)
+            for sx in (-1, 1) for sy in (-1, 1)]
+
+
+def _chair(hx, hy, c):
+    seat = 0.45
+    return _legs(hx, hy, seat, 0.02, _shade(c, 0.7)) + [
+        Part("box", (hx, hy, 0.03), (0, 0, seat), c),
+        Part("box", (0.03, hy, 0.22), (-hx + 0.03, 0, seat + 0.25), c),
+    ]
+
+
+def _bed(hx, hy, c):
+    return [
+        Part("box", (hx, hy, 0.16), (0, 0, 0.16), WOOD),
+        Part("box", (hx - 0.02, hy - 0.03, 0.1), (0, 0, 0.42), PORCELAIN),
+        Part("box", (hx * 0.72, hy - 0.01, 0.03), (hx * 0.26, 0, 0.54), c),  # blanket
+        Part("box", (0.12, hy * 0.38, 0.06), (-hx + 0.2, hy * 0.45, 0.56), PORCELAIN),
+        Part("box", (0.12, hy * 0.38, 0.06), (-hx + 0.2, -hy * 0.45, 0.56), PORCELAIN),
+        Part("box", (0.05, hy, 0.45), (-hx + 0.05, 0, 0.45), WOOD),  # headboard
+    ]
+
+
+def _sofa(hx, hy, c):
+    return [
+        Part("box", (hx, hy, 0.2), (0, 0, 0.2), _shade(c, 0.8)),
+        Part("box", (hx * 0.75, hy * 0.42, 0.07), (hx * 0.2, hy * 0.45, 0.46), c),
+        Part("box", (hx * 0.75, hy * 0.42, 0.07), (hx * 0.2, -hy * 0.45, 0.46), c),
+        Part("box", (0.12, hy, 0.38), (-hx + 0.12, 0, 0.45), c),  # back
+        Part("box", (hx, 0.1, 0.3), (0, hy - 0.1, 0.35), _shade(c, 0.9)),  # arms
+        Part("box", (hx, 0.1, 0.3), (0, -hy + 0.1, 0.35), _shade(c, 0.9)),
+    ]
+
+
+def _toilet(hx, hy, c):
+    return [
+        Part("cylinder", (0.16, 0.2), (hx * 0.25, 0, 0.2), c),
+        Part("ellipsoid", (0.22, 0.18, 0.06), (hx * 0.25, 0, 0.42), c),
+        Part("cylinder", (0.15, 0.015), (hx * 0.25, 0, 0.48), _shade(c, 0.85)),  # seat ring
+        Part("box", (0.1, hy, 0.2), (-hx + 0.1, 0, 0.62), c),  # tank
+    ]
+
+
+def _tv_monitor(hx, hy, c):
+    return [
+        Part("box", (hx, hy, 0.22), (0, 0, 0.22), WOOD),  # stand
+        Part("box", (0.04, hy * 0.95, hy * 0.55), (0, 0, 0.5 + hy * 0.55), c),  # bezel
+        Part("box", (0.005, hy * 0.88, hy * 0.49), (0.042, 0, 0.5 + hy * 0.55), (0.12, 0.22, 0.35)),  # screen
+        Part("box", (0.05, 0.1, 0.03), (0, 0, 0.47), c),
+    ]
+
+
+def _plant(hx, hy, c):
+    r = min(hx, hy)
+    return [
+        Part("cylinder", (r * 0.7, 0.18), (0, 0, 0.18), c),
+        Part("cylinder", (r * 0.6, 0.01), (0, 0, 0.36), (0.25, 0.16, 0.08)),
+        Part("cylinder", (0.015, 0.2), (0, 0, 0.55), (0.3, 0.22, 0.1)),
+        Part("ellipsoid", (r * 0.95, r * 0.95, 0.3), (0, 0, 0.85), LEAF),
+        Part("ellipsoid", (r * 0.7, r * 0.6, 0.22), (r * 0.3, r * 0.25, 1.05), _shade(LEAF, 1.25)),
+    ]
+
+
+def _table(hx, hy, c):
+    top = 0.74
+    return _legs(hx, hy, top, 0.03, _shade(c, 0.75)) + [Part("box", (hx, hy, 0.025), (0, 0, top), c)]
+
+
+def _refrigerator(hx, hy, c):
+    return [
+        Part("box", (hx, hy, 0.9), (0, 0, 0.9), c),
+        Part("box", (0.005, hy * 0.98, 0.006), (hx + 0.002, 0, 1.2), _shade(c, 0.6)),  # door gap
+        Part("box", (0.02, 0.015, 0.18), (hx + 0.02, hy * 0.7, 1.45), METAL),
+        Part("box", (0.02, 0.015, 0.25), (hx + 0.02, hy * 0.7, 0.85), METAL),
+    ]
+
+
+def _sink(hx, hy, c):
+    return [
+        Part("box", (hx, hy, 0.4), (0, 0, 0.4), WOOD),  # vanity
+        Part("box", (hx, hy, 0.03), (0, 0, 0.83), c),
+        Part("ellipsoid", (hx * 0.6, hy * 0.55, 0.02), (0.02, 0, 0.86), _shade(c, 0.7)),  # basin
+        Part("cylinder", (0.015, 0.09), (-hx + 0.08, 0, 0.95), METAL),  # tap
+        Part("capsule", (0.012, 0.06), (-hx + 0.14, 0, 1.03), METAL, (0, 1.5708, 0)),
+        Part("box", (0.01, hy * 0.7, 0.3), (-hx + 0.01, 0, 1.4), (0.75, 0.85, 0.9)),  # mirror
+    ]
+
+
+def _bookshelf(hx, hy, c):
+    height = 1.8
+    parts = [
+        Part("box", (0.02, hy, height / 2), (-hx + 0.02, 0, height / 2), c),
+        Part("box", (hx, 0.02, height / 2), (0, hy - 0.02, height / 2), c),
+        Part("box", (hx, 0.02, height / 2), (0, -hy + 0.02, height / 2), c),
+    ]
+    book_colors = [COLORS["red"], COLORS["blue"], COLORS["green"], COLORS["yellow"], COLORS["purple"]]
+    for level in range(5):
+        z = 0.02 + level * 0.44
+        parts.append(Part("box", (hx, hy, 0.02), (0, 0, z), c))
+        if level < 4:
+            for k, y in enumerate(np.linspace(-hy + 0.1, hy - 0.1, 5)):
+                parts.append(Part("box", (hx * 0.7, 0.05, 0.14), (0, float(y), z + 0.16),
+                                  book_colors[(k + level) % 5]))
+    return parts
+
+
+def _lamp(hx, hy, c):
+    r = min(hx, hy)
+    return [
+        Part("cylinder", (r * 0.8, 0.02), (0, 0, 0.02), DARK),
+        Part("cylinder", (0.015, 0.7), (0, 0, 0.72), METAL),
+        Part("cylinder", (r, 0.16), (0, 0, 1.5), c),  # shade
+    ]
+
+
+def _washing_machine(hx, hy, c):
+    return [
+        Part("box", (hx, hy, 0.43), (0, 0, 0.43), c),
+        Part("cylinder", (hy * 0.62, 0.01), (hx + 0.005, 0, 0.42), DARK, (0, 1.5708, 0)),  # door
+        Part("cylinder", (hy * 0.45, 0.012), (hx + 0.008, 0, 0.42), (0.35, 0.45, 0.55), (0, 1.5708, 0)),
+        Part("box", (0.005, hy * 0.9, 0.05), (hx + 0.003, 0, 0.78), _shade(c, 0.7)),  # control panel
+    ]
+
+
+def _microwave(hx, hy, c):
+    return [
+        Part("box", (hx, hy, 0.45), (0, 0, 0.45), WOOD),  # counter cabinet
+        Part("box", (hx, hy, 0.02), (0, 0, 0.92), (0.3, 0.3, 0.3)),  # worktop
+        Part("box", (hx * 0.7, hy * 0.62, 0.16), (0, 0, 1.1), c),
+        Part("box", (0.005, hy * 0.38, 0.11), (hx * 0.7 + 0.004, -hy * 0.15, 1.1), DARK),  # window
+        Part("box", (0.005, hy * 0.1, 0.11), (hx * 0.7 + 0.004, hy * 0.42, 1.1), METAL),  # keypad
+    ]
+
+
+def _trash_bin(hx, hy, c):
+    r = min(hx, hy)
+    return [
+        Part("cylinder", (r, 0.28), (0, 0, 0.28), c),
+        Part("cylinder", (r * 1.05, 0.02), (0, 0, 0.57), _shade(c, 0.7)),
+    ]
+
+
+BUILDERS: dict[str, Callable[[float, float, tuple[float, float, float]], list[Part]]] = {
+    "chair": _chair, "bed": _bed, "sofa": _sofa, "toilet": _toilet, "tv_monitor": _tv_monitor,
+    "plant": _plant, "table": _table, "refrigerator": _refrigerator, "sink": _sink,
+    "bookshelf": _bookshelf, "lamp": _lamp, "washing_machine": _washing_machine,
+    "microwave": _microwave, "trash_bin": _trash_bin,
+}
+
+ROOM_TYPES = ("living_room", "kitchen", "bedroom", "bathroom", "office", "corridor")
+
+# Furniture per room type: (category, probability of appearing, max count).
+ROOM_FURNITURE: dict[str, tuple[tuple[str, float, int], ...]] = {
+    "living_room": (("sofa", 1.0, 1), ("tv_monitor", 0.9, 1), ("table", 0.8, 1), ("chair", 0.8, 2),
+                    ("plant", 0.8, 2), ("lamp", 0.6, 1), ("bookshelf", 0.5, 1)),
+    "kitchen": (("refrigerator", 1.0, 1), ("microwave", 0.9, 1), ("sink", 0.8, 1), ("table", 0.7, 1),
+                ("chair", 0.7, 2), ("trash_bin", 0.8, 1), ("plant", 0.3, 1)),
+    "bedroom": (("bed", 1.0, 1), ("chair", 0.5, 1), ("lamp", 0.6, 1), ("plant", 0.5, 1),
+                ("tv_monitor", 0.4, 1), ("bookshelf", 0.4, 1)),
+    "bathroom": (("toilet", 1.0, 1), ("sink", 0.9, 1), ("washing_machine", 0.6, 1), ("trash_bin", 0.6, 1)),
+    "office": (("table", 1.0, 1), ("chair", 1.0, 2), ("tv_monitor", 0.7, 1), ("bookshelf", 0.8, 1),
+               ("plant", 0.6, 1), ("lamp", 0.5, 1), ("trash_bin", 0.5, 1)),
+    "corridor": (("plant", 0.7, 1), ("trash_bin", 0.3, 1), ("lamp", 0.3, 1)),
+}
+
+ROOM_NAMES = {"living_room": "living room", "kitchen": "kitchen", "bedroom": "bedroom",
+              "bathroom": "bathroom", "office": "office", "corridor": "corridor"}
+
+# People for tracking: clothing colours and the words instructions use for them.
+CLOTHING = ("red", "blue", "green", "yellow", "white", "black", "gray", "orange", "purple", "pink", "brown")
+GARMENTS = ("shirt", "jacket", "sweater", "hoodie", "t-shirt")
+SKIN_TONES = ((0.95, 0.80, 0.68), (0.82, 0.62, 0.46), (0.55, 0.38, 0.26), (0.36, 0.24, 0.16))
+
+
+def person_parts(shirt: tuple[float, float, float], pants: tuple[float, float, float],
+                 skin: tuple[float, float, float], height: float) -> list[Part]:
+    """A standing figure about `height` metres tall, facing +x."""
+    s = height / 1.7
+    return [
+        Part("capsule", (0.065 * s, 0.4 * s), (0, 0.09 * s, 0.45 * s), pants),  # legs
+        Part("capsule", (0.065 * s, 0.4 * s), (0, -0.09 * s, 0.45 * s), pants),
+        Part("box", (0.12 * s, 0.2 * s, 0.3 * s), (0, 0, 1.15 * s), shirt),  # torso
+        Part("capsule", (0.045 * s, 0.26 * s), (0, 0.25 * s, 1.12 * s), shirt),  # arms
+        Part("capsule", (0.045 * s, 0.26 * s), (0, -0.25 * s, 1.12 * s), shirt),
+        Part("sphere", (0.11 * s,), (0.01, 0, 1.58 * s), skin),  # head
+        Part("ellipsoid", (0.115 * s, 0.115 * s, 0.06 * s), (-0.015, 0, 1.65 * s), DARK),  # hair
+    ]

@@ -1,0 +1,201 @@
+"""Occupancy grids, geodesic distance fields, shortest paths and view points.
+
+Distances are Dijkstra on the 8-connected grid of cells the robot's disc fits in (scipy's csgraph). Two edge
+weightings share one graph: true lengths for metrics (geodesic distance to goal, SPL's d0), and lengths that
+penalise hugging walls for the expert's paths, so the expert drives through the middle of a doorway.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import numpy as np
+from scipy import ndimage
+from scipy.sparse import csr_matrix
+from scipy.sparse.csgraph import dijkstra
+
+from sim.layout import GRID_RESOLUTION, Layout, Rect, rasterize
+
+VIEW_RADIUS = 1.0  # a view point lies within this distance of the object's footprint
+TALL_OBJECT = 1.2  # furniture at least this tall blocks the line of sight
+_NEIGHBOURS = [(-1, -1), (-1, 0), (-1, 1), (0, -1), (0, 1), (1, -1), (1, 0), (1, 1)]
+
+
+@dataclass
+class Field:
+    """Geodesic distances from a set of sources, with the predecessor tree that walks back to them."""
+
+    distance: np.ndarray  # (H, W) metres, inf where unreachable
+    predecessors: np.ndarray  # per free node, -9999 at sources / unreachable
+
+
+class NavGrid:
+    def __init__(self, layout: Layout, radius: float, resolution: float = GRID_RESOLUTION):
+        self.layout = layout
+        self.radius = radius
+        self.res = resolution
+        self.bounds: Rect = layout.bounds
+        self.walls = rasterize(layout.walls, self.bounds, resolution)
+        self.obstacles = self.walls | rasterize([i.footprint for i in layout.instances], self.bounds, resolution)
+        self.clearance = ndimage.distance_transform_edt(~self.obstacles) * resolution
+        border = np.zeros_like(self.obstacles)
+        border[[0, -1], :] = border[:, [0, -1]] = True
+        self.free = (self.clearance > radius) & ~border
+        self.shape = self.free.shape
+        self._node = np.full(self.shape, -1, dtype=np.int64)
+        cells = np.flatnonzero(self.free.ravel())
+        self._node.ravel()[cells] = np.arange(len(cells))
+        self._cells = cells
+        self._metric, self._expert = self._graphs()
+
+    # --- coordinates ---------------------------------------------------------------------------------------
+    def cell(self, x: float, y: float) -> tuple[int, int]:
+        c = int(np.clip((x - self.bounds.x0) / self.res, 0, self.shape[1] - 1))
+        r = int(np.clip((y - self.bounds.y0) / self.res, 0, self.shape[0] - 1))
+        return r, c
+
+    def point(self, r: int, c: int) -> tuple[float, float]:
+        return (self.bounds.x0 + (c + 0.5) * self.res, self.bounds.y0 + (r + 0.5) * self.res)
+
+    def is_free(self, x: float, y: float) -> bool:
+        return bool(self.free[self.cell(x, y)])
+
+    def collides(self, x: float, y: float, radius: float | None = None) -> bool:
+        """True when a disc of `radius` (default: the robot's) at (x, y) touches an obstacle."""
+        r, c = self.cell(x, y)
+        return bool(self.clearance[r, c] < (self.radius if radius is None else radius))
+
+    def free_cells(self) -> np.ndarray:
+        """(N, 2) row/col indices of every cell the robot fits in."""
+        return np.argwhere(self.free)
+
+    # --- graphs and fields ---------------------------------------------------------------------------------
+    def _graphs(self) -> tuple[csr_matrix, csr_matrix]:
+        h, w = self.shape
+        rows, cols = np.divmod(self._cells, w)
+        src, dst, length = [], [], []
+        for dr, dc in _NEIGHBOURS:
+            r2, c2 = rows + dr, cols + dc
+            ok = (r2 >= 0) & (r2 < h) & (c2 >= 0) & (c2 < w)
+            ok[ok] &= self.free[r2[ok], c2[ok]]
+            if dr and dc:  # no corner cutting past an obstacle
+                ok[ok] &= self.free[rows[ok] + dr, cols[ok]] & self.free[rows[ok], cols[ok] + dc]
+            src.append(np.flatnonzero(ok))
+            dst.append(self._node[r2[ok], c2[ok]])
+            length.append(np.full(int(ok.sum()), math.hypot(dr, dc) * self.res))
+        s, d, L = np.concatenate(src), np.concatenate(dst), np.concatenate(length)
+        n = len(self._cells)
+        clear = self.clearance.ravel()[self._cells]
+        comfort = self.radius + 0.35  # beyond this clearance there is no penalty
+        penalty = 1.0 + 4.0 * np.clip((comfort - np.minimum(clear[s], clear[d])) / comfort, 0.0, 1.0) ** 2
+        return csr_matrix((L, (s, d)), shape=(n, n)), csr_matrix((L * penalty, (s, d)), shape=(n, n))
+
+    def field(self, sources: np.ndarray, expert: bool = False) -> Field:
+        """Distances from the nearest of `sources` ((N, 2) cells); `expert` uses the wall-averse weights."""
+        nodes = self._node[sources[:, 0], sources[:, 1]]
+        nodes = np.unique(nodes[nodes >= 0])
+        dist_full = np.full(self.shape, np.inf)
+        if len(nodes) == 0:
+            return Field(dist_full, np.full(len(self._cells), -9999))
+        dist, pred, _ = dijkstra(self._expert if expert else self._metric, indices=nodes, min_only=True,
+                              return_predecessors=True)
+        dist_full.ravel()[self._cells] = dist
+        return Field(dist_full, pred)
+
+    def distance(self, fld: Field, x: float, y: float) -> float:
+        """Geodesic distance from (x, y) to the field's sources; off-grid points take the nearest free cell."""
+        r, c = self.cell(x, y)
+        if self._node[r, c] >= 0:
+            return float(fld.distance[r, c])
+        free = np.argwhere(self.free[max(0, r - 6):r + 7, max(0, c - 6):c + 7])
+        if len(free) == 0:
+            return math.inf
+        free += (max(0, r - 6), max(0, c - 6))
+        k = int(np.argmin(np.hypot(free[:, 0] - r, free[:, 1] - c)))
+        return float(fld.distance[free[k, 0], free[k, 1]]) + float(np.hypot(*(free[k] - (r, c)))) * self.res
+
+    def path(self, fld: Field, x: float, y: float) -> np.ndarray:
+        """World points from (x, y) down the predecessor tree to the nearest source; empty if unreachable."""
+        r, c = self.cell(x, y)
+        node = int(self._node[r, c])
+        if node < 0 or not np.isfinite(fld.distance[r, c]):
+            return np.zeros((0, 2))
+        nodes = [node]
+        while fld.predecessors[nodes[-1]] >= 0:
+            nodes.append(int(fld.predecessors[nodes[-1]]))
+        rr, cc = np.divmod(self._cells[nodes], self.shape[1])
+        return np.stack([self.bounds.x0 + (cc + 0.5) * self.res, self.bounds.y0 + (rr + 0.5) * self.res], axis=1)
+
+    # --- line of sight and view points ----------------------------------------------------------------------
+    def line_of_sight(self, blockers: np.ndarray, a: np.ndarray, b: tuple[float, float]) -> np.ndarray:
+        """For each point in `a` ((N, 2) world), True when the straight line to `b` crosses no blocker cell."""
+        b_arr = np.asarray(b, dtype=float)
+        steps = int(np.ceil(np.max(np.linalg.norm(a - b_arr, axis=1), initial=0.0) / (self.res / 2))) + 1
+        t = np.linspace(0.0, 1.0, steps)[None, :, None]
+        pts = a[:, None, :] * (1 - t) + b_arr[None, None, :] * t
+        cols = np.clip(((pts[..., 0] - self.bounds.x0) / self.res).astype(int), 0, self.shape[1] - 1)
+        rows = np.clip(((pts[..., 1] - self.bounds.y0) / self.res).astype(int), 0, self.shape[0] - 1)
+        return ~blockers[rows, cols].any(axis=1)
+
+    def view_points(self, instance_id: str, reachable: np.ndarray | None = None) -> np.ndarray:
+        """(N, 2) free cells within VIEW_RADIUS of the instance's footprint that see its centre."""
+        inst = self.layout.instance(instance_id)
+        fp = inst.footprint
+        r0, c0 = self.cell(fp.x0 - VIEW_RADIUS, fp.y0 - VIEW_RADIUS)
+        r1, c1 = self.cell(fp.x1 + VIEW_RADIUS, fp.y1 + VIEW_RADIUS)
+        window = self.free[r0:r1 + 1, c0:c1 + 1]
+        if reachable is not None:
+            window = window & reachable[r0:r1 + 1, c0:c1 + 1]
+        cells = np.argwhere(window) + (r0, c0)
+        if len(cells) == 0:
+            return cells
+        xy = np.stack([self.bounds.x0 + (cells[:, 1] + 0.5) * self.res,
+                       self.bounds.y0 + (cells[:, 0] + 0.5) * self.res], axis=1)
+        dx = np.maximum(np.maximum(fp.x0 - xy[:, 0], 0), xy[:, 0] - fp.x1)
+        dy = np.maximum(np.maximum(fp.y0 - xy[:, 1], 0), xy[:, 1] - fp.y1)
+        near = np.hypot(dx, dy) <= VIEW_RADIUS
+        cells, xy = cells[near], xy[near]
+        tall = [i.footprint for i in self.layout.instances if i.height >= TALL_OBJECT and i.instance_id != instance_id]
+        blockers = self.walls | rasterize(tall, self.bounds, self.res)
+        fr0, fc0 = self.cell(fp.x0, fp.y0)
+        fr1, fc1 = self.cell(fp.x1, fp.y1)
+        blockers[fr0:fr1 + 1, fc0:fc1 + 1] = False
+        return cells[self.line_of_sight(blockers, xy, (inst.x, inst.y))]
+
+    def largest_component(self) -> np.ndarray:
+        """The biggest connected region of free cells: where starts and goals may lie."""
+        labels, n = ndimage.label(self.free, structure=np.ones((3, 3)))
+        if n == 0:
+            return np.zeros_like(self.free)
+        sizes = np.bincount(labels.ravel())[1:]
+        return labels == (int(np.argmax(sizes)) + 1)
+
+
+def smooth_path(grid: NavGrid, points: np.ndarray, window: int = 9) -> np.ndarray:
+    """Moving-average the 8-connected staircase into a drivable curve, keeping raw points where smoothing
+    would leave free space; endpoints are kept exactly."""
+    if len(points) <= 2:
+        return points
+    pad = window // 2
+    padded = np.concatenate([np.repeat(points[:1], pad, 0), points, np.repeat(points[-1:], pad, 0)])
+    kernel = np.ones(window) / window
+    smooth = np.stack([np.convolve(padded[:, k], kernel, mode="valid") for k in range(2)], axis=1)
+    ok = np.array([grid.is_free(x, y) for x, y in smooth])
+    smooth[~ok] = points[~ok]
+    smooth[0], smooth[-1] = points[0], points[-1]
+    return smooth
+
+
+def resample(points: np.ndarray, spacing: float) -> np.ndarray:
+    """Points every `spacing` metres of arc length along a polyline, the last point always included."""
+    if len(points) < 2:
+        return points.copy()
+    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
+    s = np.concatenate([[0.0], np.cumsum(seg)])
+    if s[-1] < 1e-9:
+        return points[:1].copy()
+    targets = np.arange(0.0, s[-1], spacing)
+    if s[-1] - targets[-1] > 1e-6:
+        targets = np.append(targets, s[-1])
+    return np.stack([np.interp(targets, s, points[:, k]) for k in range(2)], axis=1)

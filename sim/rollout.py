@@ -1,0 +1,298 @@
+"""Expert rollouts: shortest-path experts for goal tasks, a path-following expert for tracking.
+
+`rollout_episodes` is what the dataset builder calls; `Scene` is shared with the closed-loop evaluator.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+
+import numpy as np
+
+from sim.layout import Layout, SceneConfig, generate_layout
+from sim.mjcf import CAMERA_PRESETS
+from sim.planning import Field, NavGrid, resample, smooth_path
+from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepFacts
+from sim.tasks import FOLLOW_GAP, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
+from sim.world import MIN_VISIBLE_FRACTION, World
+
+MAX_VIEW_FRACTION = 0.30  # a target filling more of the frame than this is "too close to be in view"
+DOORWAY_DEPTH = 0.4  # how far either side of a doorway still counts as "in the doorway"
+
+
+@dataclass(frozen=True)
+class RolloutConfig:
+    """How experts move and what each step records. Bad values raise ValueError naming the field."""
+
+    camera: str = "habitat"
+    width: int = 224
+    height: int = 224
+    depth: bool = False
+    step_spacing: float = 0.25  # metres travelled per step (goal tasks)
+    turn_step_deg: float = 30.0  # largest turn per step
+    horizon: int = 8  # waypoints in each trajectory label
+    step_dt: float = 0.5  # seconds per step
+    max_steps: int = 500
+    max_track_steps: int = 300
+    track_speed: float = 1.2  # the tracking expert's top speed, m/s
+
+    def __post_init__(self) -> None:
+        if self.camera not in CAMERA_PRESETS:
+            raise ValueError(f"camera: unknown preset {self.camera!r} (choose from {', '.join(CAMERA_PRESETS)})")
+        for name in ("width", "height"):
+            if not 16 <= getattr(self, name) <= 2048:
+                raise ValueError(f"{name}: must be within 16..2048, got {getattr(self, name)}")
+        if not 0.05 <= self.step_spacing <= 2.0:
+            raise ValueError(f"step_spacing: must be within 0.05..2.0 m, got {self.step_spacing}")
+        if not 1.0 <= self.turn_step_deg <= 180.0:
+            raise ValueError(f"turn_step_deg: must be within 1..180, got {self.turn_step_deg}")
+        if not 1 <= self.horizon <= 64:
+            raise ValueError(f"horizon: must be within 1..64, got {self.horizon}")
+        if self.step_dt <= 0 or self.max_steps < 2 or self.max_track_steps < 2 or self.track_speed <= 0:
+            raise ValueError("step_dt, max_steps, max_track_steps and track_speed must be positive")
+
+    @property
+    def turn_step(self) -> float:
+        return math.radians(self.turn_step_deg)
+
+
+def wrap(angle: float) -> float:
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
+def to_robot_frame(pose: Pose, points: np.ndarray) -> np.ndarray:
+    """World (x, y, yaw) rows into the frame of `pose`: x forward, y left, theta relative heading."""
+    c, s = math.cos(pose.yaw), math.sin(pose.yaw)
+    dx, dy = points[:, 0] - pose.x, points[:, 1] - pose.y
+    theta = (points[:, 2] - pose.yaw + math.pi) % (2 * math.pi) - math.pi
+    return np.stack([c * dx + s * dy, -s * dx + c * dy, theta], axis=1).astype(np.float32)
+
+
+def scene_id(seed: int) -> str:
+    return f"apt-{seed:06d}"
+
+
+@dataclass
+class Scene:
+    """A layout, its planning grid, the instances that can be goals, and the rendered world."""
+
+    seed: int
+    layout: Layout
+    grid: NavGrid
+    reachable: np.ndarray
+    views: dict[str, np.ndarray]
+    world: World
+    _fields: dict = field(default_factory=dict)
+
+    @classmethod
+    def build(cls, seed: int, scene: SceneConfig | None = None, rollout: RolloutConfig | None = None) -> Scene:
+        rollout = rollout or RolloutConfig()
+        layout = generate_layout(seed, scene or SceneConfig())
+        grid = NavGrid(layout, CAMERA_PRESETS[rollout.camera].radius)
+        reachable = grid.largest_component()
+        world = World(layout, rollout.camera, rollout.width, rollout.height)
+        return cls(seed, layout, grid, reachable, goal_instances(layout, grid, reachable), world)
+
+    @property
+    def scene_id(self) -> str:
+        return scene_id(self.seed)
+
+    def goal_field(self, instance_ids: tuple[str, ...], expert: bool = False) -> Field:
+        key = (instance_ids, expert)
+        if key not in self._fields:
+            cells = np.concatenate([self.views[i] for i in instance_ids if i in self.views])
+            self._fields[key] = self.grid.field(cells, expert=expert)
+        return self._fields[key]
+
+    def room_exits(self, room_id: str) -> int:
+        return len(self.layout.doors_of(room_id))
+
+    def in_doorway(self, x: float, y: float) -> bool:
+        for d in self.layout.doors:
+            r = d.rect
+            grow_x = DOORWAY_DEPTH if d.axis == "y" else 0.0
+            grow_y = DOORWAY_DEPTH if d.axis == "x" else 0.0
+            if r.x0 - grow_x <= x <= r.x1 + grow_x and r.y0 - grow_y <= y <= r.y1 + grow_y:
+                return True
+        return False
+
+    def close(self) -> None:
+        self.world.close()
+
+
+def _turn_towards(poses: list[Pose], x: float, y: float, heading: float, turn_step: float) -> float:
+    """Append turn-in-place poses until within one turn step of `heading`; return the current yaw."""
+    yaw = poses[-1].yaw
+    while abs(wrap(heading - yaw)) > turn_step + 1e-9:
+        yaw = wrap(yaw + math.copysign(turn_step, wrap(heading - yaw)))
+        poses.append(Pose(x, y, yaw))
+    return yaw
+
+
+def goal_expert_poses(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig) -> list[Pose]:
+    """The expert's poses from start to STOP: drive the shortest path, then turn to face the goal."""
+    fld = scene.goal_field(spec.goal.instance_ids, expert=True)
+    raw = scene.grid.path(fld, spec.start.x, spec.start.y)
+    if len(raw) == 0:
+        raise EpisodeUnavailable("goal unreachable from start")
+    path = resample(smooth_path(scene.grid, raw), cfg.step_spacing)
+    poses = [spec.start]
+    x, y = spec.start.x, spec.start.y
+    for px, py in path[1:]:
+        heading = math.atan2(py - y, px - x)
+        _turn_towards(poses, x, y, heading, cfg.turn_step)
+        x, y = float(px), float(py)
+        poses.append(Pose(x, y, heading))
+    goal = min((scene.layout.instance(i) for i in spec.goal.instance_ids),
+               key=lambda inst: math.hypot(inst.x - x, inst.y - y))
+    face = math.atan2(goal.y - y, goal.x - x)
+    _turn_towards(poses, x, y, face, cfg.turn_step)
+    if abs(wrap(face - poses[-1].yaw)) > 1e-6:
+        poses.append(Pose(x, y, face))
+    return poses
+
+
+def track_expert_poses(spec: EpisodeSpec, cfg: RolloutConfig) -> list[Pose]:
+    """Follow the target's own route, FOLLOW_GAP metres of arc behind it, turning to face it."""
+    route = spec.follow_route
+    assert route is not None
+    s_route = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+    target = spec.people[0].path
+    max_turn = 2 * cfg.turn_step
+    poses = [spec.start]
+    s = 0.0
+    for k in range(1, len(target)):
+        s_target = spec.follow_offset + target[k, 3]
+        s += float(np.clip(s_target - FOLLOW_GAP - s, 0.0, cfg.track_speed * cfg.step_dt))
+        x, y = float(np.interp(s, s_route, route[:, 0])), float(np.interp(s, s_route, route[:, 1]))
+        face = math.atan2(target[k, 1] - y, target[k, 0] - x)
+        yaw = poses[-1].yaw + float(np.clip(wrap(face - poses[-1].yaw), -max_turn, max_turn))
+        poses.append(Pose(x, y, wrap(yaw)))
+    return poses
+
+
+def trajectory_labels(poses: list[Pose], horizon: int) -> list[np.ndarray]:
+    """Per step, the next `horizon` poses in that step's robot frame, padded with the final pose."""
+    arr = np.array([p.as_tuple() for p in poses])
+    labels = []
+    for t, pose in enumerate(poses):
+        idx = np.minimum(np.arange(t + 1, t + 1 + horizon), len(poses) - 1)
+        labels.append(to_robot_frame(pose, arr[idx]))
+    return labels
+
+
+def _place_people(world: World, spec: EpisodeSpec, k: int) -> None:
+    for person in spec.people:
+        x, y, yaw = person.path[min(k, len(person.path) - 1), :3]
+        world.set_person(person.slot, float(x), float(y), float(yaw))
+
+
+def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str = "train") -> Episode:
+    """Render the expert's episode: frames, poses, labels and privileged facts per step."""
+    world = scene.world
+    for slot in range(len(world.labels) - len(scene.layout.instances)):
+        world.park_person(slot)
+    for person in spec.people:
+        world.dress_person(person.slot, person.shirt, person.pants, person.skin)
+    tracking = spec.task == "track"
+    poses = track_expert_poses(spec, cfg) if tracking else goal_expert_poses(scene, spec, cfg)
+    limit = cfg.max_track_steps if tracking else cfg.max_steps
+    finished = len(poses) <= limit
+    poses = poses[:limit]
+    metric = None if tracking else scene.goal_field(spec.goal.instance_ids)
+    goal_ids = set(spec.goal.instance_ids)
+    labels = trajectory_labels(poses, cfg.horizon)
+    steps, visited = [], []
+    n_objects = len(scene.layout.instances)
+    for k, pose in enumerate(poses):
+        _place_people(world, spec, k)
+        rgb, depth, seg = world.render(pose, depth=cfg.depth)
+        visible = world.visible(pose, seg)
+        room = scene.layout.room_at(pose.x, pose.y)
+        room_id = room.room_id if room else "outside"
+        if room_id not in visited:
+            visited.append(room_id)
+        if tracking:
+            tx, ty = spec.people[0].path[min(k, len(spec.people[0].path) - 1), :2]
+            goal_distance = math.hypot(tx - pose.x, ty - pose.y)
+            frac = world.pixel_fractions(seg).get(n_objects, 0.0)
+            goal_visible = MIN_VISIBLE_FRACTION <= frac < MAX_VIEW_FRACTION
+            others = [math.hypot(p.path[min(k, len(p.path) - 1), 0] - pose.x,
+                                 p.path[min(k, len(p.path) - 1), 1] - pose.y) for p in spec.people[1:]]
+            distractor = min(others, default=math.inf)
+        else:
+            goal_distance = scene.grid.distance(metric, pose.x, pose.y)
+            goal_visible = any(v.instance_id in goal_ids for v in visible)
+            distractor = math.inf
+        facts = StepFacts(room_id, room.room_type if room else "outside", tuple(visited),
+                          scene.room_exits(room_id), scene.in_doorway(pose.x, pose.y), visible, goal_visible,
+                          round(float(goal_distance), 4), round(float(distractor), 4))
+        steps.append(Step(k, round(k * cfg.step_dt, 4), pose, rgb, labels[k], k == len(poses) - 1, facts, depth))
+    d0 = steps[0].facts.goal_distance
+    info = {"expert_finished": finished, "people": [
+        {"slot": p.slot, "role": p.role, "shirt": p.shirt, "pants": p.pants, "garment": p.garment}
+        for p in spec.people]}
+    goal = spec.goal
+    if spec.task == "imagenav":
+        goal = _with_goal_image(scene, spec, cfg)
+    return Episode(spec.episode_id, spec.task, spec.task_split, scene.scene_id, scene.seed, split,
+                   spec.instruction, goal, spec.start, steps, d0, cfg.camera, cfg.step_dt, info)
+
+
+def _with_goal_image(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig) -> GoalSpec:
+    """Render the goal photo from a view point 0.8-1.6 m from the instance, facing it."""
+    iid = spec.goal.instance_ids[0]
+    inst = scene.layout.instance(iid)
+    cells = scene.views[iid]
+    xy = np.array([scene.grid.point(int(r), int(c)) for r, c in cells])
+    dist = np.hypot(xy[:, 0] - inst.x, xy[:, 1] - inst.y)
+    good = np.flatnonzero((dist >= 0.8) & (dist <= 1.6))
+    k = int(good[len(good) // 2]) if len(good) else int(np.argmax(dist))
+    x, y = float(xy[k, 0]), float(xy[k, 1])
+    pose = Pose(round(x, 4), round(y, 4), round(math.atan2(inst.y - y, inst.x - x), 4))
+    for slot in range(len(scene.world.labels) - len(scene.layout.instances)):
+        scene.world.park_person(slot)
+    rgb, _, _ = scene.world.render(pose, segmentation=False)
+    return GoalSpec(spec.goal.kind, spec.goal.category, spec.goal.instance_ids, spec.goal.description, pose, rgb)
+
+
+def episode_rng(scene_seed: int, seed: int, task: str, index: int) -> np.random.Generator:
+    return np.random.default_rng([scene_seed, seed, TASKS.index(task), index])
+
+
+def make_specs(scene: Scene, task: str, count: int, seed: int, cfg: RolloutConfig,
+               task_split: str | None = None) -> Iterator[EpisodeSpec]:
+    """`count` episode specs for one scene; draws that the scene cannot host are redrawn (bounded)."""
+    if task not in TASKS:
+        raise ValueError(f"unknown task {task!r} (choose from {', '.join(TASKS)})")
+    made, index = 0, 0
+    while made < count:
+        if index >= 4 * count + 8:
+            raise EpisodeUnavailable(f"scene {scene.scene_id} cannot host {count} {task} episodes")
+        rng = episode_rng(scene.seed, seed, task, index)
+        split = task_split if task_split is not None else str(TASK_SPLITS[task][
+            int(rng.integers(len(TASK_SPLITS[task])))])
+        episode_id = f"{task}-{scene.scene_id}-s{seed}-{index:04d}"
+        index += 1
+        try:
+            spec, _ = make_spec(task, split, episode_id, rng, scene.layout, scene.grid, scene.reachable,
+                                scene.views, cfg.step_dt, cfg.max_track_steps)
+        except EpisodeUnavailable:
+            continue
+        made += 1
+        yield spec
+
+
+def rollout_episodes(scene_seed: int, task: str, count: int, *, seed: int, scene: SceneConfig | None = None,
+                     rollout: RolloutConfig | None = None, task_split: str | None = None,
+                     split: str = "train") -> Iterator[Episode]:
+    """`count` expert episodes of `task` in the apartment of `scene_seed`; deterministic in its arguments."""
+    cfg = rollout or RolloutConfig()
+    built = Scene.build(scene_seed, scene, cfg)
+    try:
+        for spec in make_specs(built, task, count, seed, cfg, task_split):
+            yield run_expert(built, spec, cfg, split)
+    finally:
+        built.close()
