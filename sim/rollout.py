@@ -12,13 +12,13 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.layout import Layout, SceneConfig, generate_layout
+from sim.metrics import MAX_VIEW_FRACTION, MIN_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS
 from sim.planning import Field, NavGrid, resample, smooth_path
 from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepFacts
 from sim.tasks import FOLLOW_GAP, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
-from sim.world import MIN_VISIBLE_FRACTION, World
+from sim.world import World
 
-MAX_VIEW_FRACTION = 0.30  # a target filling more of the frame than this is "too close to be in view"
 DOORWAY_DEPTH = 0.4  # how far either side of a doorway still counts as "in the doorway"
 
 
@@ -131,22 +131,21 @@ def _turn_towards(poses: list[Pose], x: float, y: float, heading: float, turn_st
     return yaw
 
 
-def goal_expert_poses(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig) -> list[Pose]:
-    """The expert's poses from start to STOP: drive the shortest path, then turn to face the goal."""
-    fld = scene.goal_field(spec.goal.instance_ids, expert=True)
-    raw = scene.grid.path(fld, spec.start.x, spec.start.y)
+def plan_goal_poses(scene: Scene, start: Pose, instance_ids: tuple[str, ...], cfg: RolloutConfig) -> list[Pose]:
+    """The expert's poses from `start` to STOP: drive the shortest path, then turn to face the nearest goal."""
+    fld = scene.goal_field(instance_ids, expert=True)
+    raw = scene.grid.path(fld, start.x, start.y)
     if len(raw) == 0:
         raise EpisodeUnavailable("goal unreachable from start")
     path = resample(smooth_path(scene.grid, raw), cfg.step_spacing)
-    poses = [spec.start]
-    x, y = spec.start.x, spec.start.y
+    poses = [start]
+    x, y = start.x, start.y
     for px, py in path[1:]:
         heading = math.atan2(py - y, px - x)
         _turn_towards(poses, x, y, heading, cfg.turn_step)
         x, y = float(px), float(py)
         poses.append(Pose(x, y, heading))
-    goal = min((scene.layout.instance(i) for i in spec.goal.instance_ids),
-               key=lambda inst: math.hypot(inst.x - x, inst.y - y))
+    goal = min((scene.layout.instance(i) for i in instance_ids), key=lambda inst: math.hypot(inst.x - x, inst.y - y))
     face = math.atan2(goal.y - y, goal.x - x)
     _turn_towards(poses, x, y, face, cfg.turn_step)
     if abs(wrap(face - poses[-1].yaw)) > 1e-6:
@@ -197,7 +196,10 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
     for person in spec.people:
         world.dress_person(person.slot, person.shirt, person.pants, person.skin)
     tracking = spec.task == "track"
-    poses = track_expert_poses(spec, cfg) if tracking else goal_expert_poses(scene, spec, cfg)
+    if tracking:
+        poses = track_expert_poses(spec, cfg)
+    else:
+        poses = plan_goal_poses(scene, spec.start, spec.goal.instance_ids, cfg)
     limit = cfg.max_track_steps if tracking else cfg.max_steps
     finished = len(poses) <= limit
     poses = poses[:limit]
@@ -218,7 +220,7 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
             tx, ty = spec.people[0].path[min(k, len(spec.people[0].path) - 1), :2]
             goal_distance = math.hypot(tx - pose.x, ty - pose.y)
             frac = world.pixel_fractions(seg).get(n_objects, 0.0)
-            goal_visible = MIN_VISIBLE_FRACTION <= frac < MAX_VIEW_FRACTION
+            goal_visible = MIN_VIEW_FRACTION < frac < MAX_VIEW_FRACTION
             others = [math.hypot(p.path[min(k, len(p.path) - 1), 0] - pose.x,
                                  p.path[min(k, len(p.path) - 1), 1] - pose.y) for p in spec.people[1:]]
             distractor = min(others, default=math.inf)
@@ -236,12 +238,12 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
         for p in spec.people]}
     goal = spec.goal
     if spec.task == "imagenav":
-        goal = _with_goal_image(scene, spec, cfg)
+        goal = with_goal_image(scene, spec)
     return Episode(spec.episode_id, spec.task, spec.task_split, scene.scene_id, scene.seed, split,
                    spec.instruction, goal, spec.start, steps, d0, cfg.camera, cfg.step_dt, info)
 
 
-def _with_goal_image(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig) -> GoalSpec:
+def with_goal_image(scene: Scene, spec: EpisodeSpec) -> GoalSpec:
     """Render the goal photo from a view point 0.8-1.6 m from the instance, facing it."""
     iid = spec.goal.instance_ids[0]
     inst = scene.layout.instance(iid)

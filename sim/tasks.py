@@ -28,7 +28,7 @@ MAX_START_DISTANCE = 30.0
 FOLLOW_GAP = 2.0  # the tracking expert keeps this far behind the target, along its path
 
 
-class EpisodeUnavailable(Exception):
+class EpisodeUnavailable(ValueError):
     """This scene cannot host the requested episode (e.g. no instance of any eligible category)."""
 
 
@@ -129,25 +129,38 @@ def sample_start(rng: np.random.Generator, grid: NavGrid, reachable: np.ndarray,
     return Pose(round(x, 4), round(y, 4), round(float(rng.uniform(-math.pi, math.pi)), 4))
 
 
+def _heading(points: np.ndarray, from_end: bool, span: float = 1.0) -> np.ndarray:
+    """Unit direction of the first (or last) `span` metres of a polyline."""
+    pts = points[::-1] if from_end else points
+    d = np.linalg.norm(pts - pts[0], axis=1)
+    k = int(np.searchsorted(d, span)) if d[-1] >= span else len(pts) - 1
+    v = pts[k] - pts[0]
+    v = -v if from_end else v
+    n = float(np.linalg.norm(v))
+    return v / n if n > 1e-9 else v
+
+
 def _walk_path(rng: np.random.Generator, grid: NavGrid, reachable: np.ndarray, start: tuple[float, float],
                legs: int) -> np.ndarray:
-    """A person's route: shortest paths through `legs` random reachable points, smoothed."""
+    """A person's route through `legs` random reachable points along shortest paths, smoothed. A new leg may
+    not double back on the last one: people who turn around walk into whoever follows them."""
     cells = np.argwhere(reachable)
-    points = [np.asarray(start)[None, :]]
-    here = start
+    route = np.asarray(start, dtype=float)[None, :]
     for _ in range(legs):
         for _attempt in range(20):
             r, c = cells[int(rng.integers(len(cells)))]
+            here = route[-1]
             goal = grid.point(int(r), int(c))
-            if math.hypot(goal[0] - here[0], goal[1] - here[1]) > 3.0:
+            if math.hypot(goal[0] - here[0], goal[1] - here[1]) < 3.0:
+                continue
+            leg = grid.path(grid.field(np.array([[r, c]]), expert=True), *here)
+            if len(leg) < 2:
+                continue
+            leg = smooth_path(grid, leg)
+            if len(route) == 1 or float(_heading(route, True) @ _heading(leg, False)) > -0.2:
+                route = np.concatenate([route, leg[1:]])
                 break
-        fld = grid.field(np.array([[r, c]]), expert=True)
-        leg = grid.path(fld, *here)
-        if len(leg) < 2:
-            continue
-        points.append(smooth_path(grid, leg)[1:])
-        here = goal
-    return np.concatenate(points)
+    return route
 
 
 def _timed(rng: np.random.Generator, route: np.ndarray, dt: float, steps: int | None = None,

@@ -7,13 +7,13 @@ import math
 import mujoco
 import numpy as np
 
-import sim.gl  # noqa: F401  (sets MUJOCO_GL before mujoco loads)
 from sim.catalog import COLORS
 from sim.layout import Layout
+from sim.metrics import MIN_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS, PARKED_Z, PERSON_SLOTS, CameraPreset, build_mjcf
 from sim.records import Pose, VisibleInstance
 
-MIN_VISIBLE_FRACTION = 0.002  # about 100 pixels of a 224x224 frame
+MIN_VISIBLE_FRACTION = MIN_VIEW_FRACTION  # one threshold for "visible" everywhere: about 100 px at 224x224
 
 
 class World:

@@ -1,0 +1,332 @@
+"""Closed-loop evaluation: a policy sees frames and an instruction, answers with waypoints and a stop flag,
+and the NMPC drives the robot along them in the simulator, with collision checks, under the field's metrics."""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Callable, Sequence
+from dataclasses import asdict, dataclass, field
+from typing import Protocol
+
+import numpy as np
+
+from sim.layout import SceneConfig
+from sim.metrics import (
+    MAX_STEPS,
+    SUCCESS_DISTANCE,
+    GoalMetrics,
+    TrackingMeter,
+    TrackingResult,
+    aggregate_goal,
+    aggregate_tracking,
+    goal_metrics,
+)
+from sim.nmpc import NMPCConfig, TrajectoryExecutor, UnicycleNMPC
+from sim.records import TASKS, Pose
+from sim.rollout import (
+    RolloutConfig,
+    Scene,
+    make_specs,
+    plan_goal_poses,
+    to_robot_frame,
+    with_goal_image,
+)
+from sim.tasks import FOLLOW_GAP, EpisodeSpec, EpisodeUnavailable
+
+EPISODES_PER_SCENE = 4
+EVAL_SCENE_BASE = 900_000  # evaluation apartments; keep build recipes' scene seeds below this
+
+
+@dataclass
+class Observation:
+    step: int
+    timestamp: float
+    rgb: np.ndarray
+
+
+@dataclass
+class Action:
+    trajectory: np.ndarray  # (n, 3) waypoints (x, y, theta) in the robot frame, one per step_dt
+    stop: bool = False
+
+
+@dataclass
+class EpisodeContext:
+    """What a policy is told at the start of an episode. `privileged` is for the expert only."""
+
+    task: str
+    instruction: str
+    step_dt: float
+    goal_image: np.ndarray | None = None
+    privileged: dict = field(default_factory=dict)
+
+
+class Policy(Protocol):
+    name: str
+
+    def reset(self, context: EpisodeContext) -> None: ...
+
+    def act(self, observations: Sequence[Observation], instruction: str) -> Action: ...
+
+
+class ExpertPolicy:
+    """Shortest-path expert (goal tasks) or route follower (tracking), replanning from the true pose."""
+
+    name = "expert"
+
+    def __init__(self, cfg: RolloutConfig):
+        self.cfg = cfg
+
+    def reset(self, context: EpisodeContext) -> None:
+        self.ctx = context
+        self.state = context.privileged
+
+    def act(self, observations: Sequence[Observation], instruction: str) -> Action:
+        pose: Pose = self.state["pose"]()
+        if self.ctx.task == "track":
+            return self._follow(pose)
+        scene: Scene = self.state["scene"]
+        spec: EpisodeSpec = self.state["spec"]
+        try:
+            plan = plan_goal_poses(scene, _on_grid(scene, pose), spec.goal.instance_ids, self.cfg)
+        except EpisodeUnavailable:
+            return Action(np.zeros((self.cfg.horizon, 3), np.float32), stop=True)
+        at_goal = scene.grid.distance(scene.goal_field(spec.goal.instance_ids), pose.x, pose.y) < 0.05
+        if len(plan) <= 1 or (at_goal and len(plan) <= 2):
+            return Action(np.zeros((self.cfg.horizon, 3), np.float32), stop=True)
+        arr = np.array([p.as_tuple() for p in plan[1:]])
+        idx = np.minimum(np.arange(self.cfg.horizon), len(arr) - 1)
+        return Action(to_robot_frame(pose, arr[idx]))
+
+    def _follow(self, pose: Pose) -> Action:
+        spec: EpisodeSpec = self.state["spec"]
+        k = self.state["step"]()
+        route = spec.follow_route
+        s_route = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+        target = spec.people[0].path
+        now, prev = target[min(k, len(target) - 1)], target[max(0, min(k, len(target) - 1) - 1)]
+        v_target = (now[3] - prev[3]) / self.cfg.step_dt
+        near = np.flatnonzero(np.abs(s_route - self.state.setdefault("s", 0.0)) < 1.5)
+        j = near[int(np.argmin(np.hypot(route[near, 0] - pose.x, route[near, 1] - pose.y)))]
+        self.state["s"] = s_robot = float(s_route[j])
+        waypoints = []
+        for i in range(1, self.cfg.horizon + 1):
+            s_goal = spec.follow_offset + now[3] + v_target * i * self.cfg.step_dt - FOLLOW_GAP
+            s = float(np.clip(s_goal, s_robot, s_robot + self.cfg.track_speed * i * self.cfg.step_dt))
+            x, y = np.interp(s, s_route, route[:, 0]), np.interp(s, s_route, route[:, 1])
+            tx = np.interp(spec.follow_offset + now[3] + v_target * i * self.cfg.step_dt, s_route, route[:, 0])
+            ty = np.interp(spec.follow_offset + now[3] + v_target * i * self.cfg.step_dt, s_route, route[:, 1])
+            waypoints.append((x, y, math.atan2(ty - y, tx - x)))
+        return Action(to_robot_frame(pose, np.array(waypoints)))
+
+
+class RandomPolicy:
+    """Drives forward and turns at random and stops at random: the floor any learned policy must beat."""
+
+    name = "random"
+
+    def __init__(self, cfg: RolloutConfig, seed: int = 0, stop_probability: float = 0.02):
+        self.cfg = cfg
+        self.seed = seed
+        self.stop_probability = stop_probability
+        self.episodes = 0
+
+    def reset(self, context: EpisodeContext) -> None:
+        self.rng = np.random.default_rng([self.seed, self.episodes])
+        self.episodes += 1
+
+    def act(self, observations: Sequence[Observation], instruction: str) -> Action:
+        if self.rng.random() < self.stop_probability:
+            return Action(np.zeros((self.cfg.horizon, 3), np.float32), stop=True)
+        speed = self.rng.uniform(0.0, self.cfg.step_spacing)
+        turn = self.rng.uniform(-self.cfg.turn_step, self.cfg.turn_step)
+        pts, x, y, th = [], 0.0, 0.0, 0.0
+        for _ in range(self.cfg.horizon):
+            th += turn
+            x, y = x + speed * math.cos(th), y + speed * math.sin(th)
+            pts.append((x, y, th))
+        return Action(np.array(pts, np.float32))
+
+
+POLICIES: dict[str, Callable[[RolloutConfig, int], Policy]] = {
+    "expert": lambda cfg, seed: ExpertPolicy(cfg),
+    "random": lambda cfg, seed: RandomPolicy(cfg, seed),
+}
+
+
+def _on_grid(scene: Scene, pose: Pose) -> Pose:
+    """Snap a pose that drifted into an obstacle's inflation onto the nearest free cell."""
+    if scene.grid.is_free(pose.x, pose.y):
+        return pose
+    free = scene.grid.free_cells()
+    r, c = scene.grid.cell(pose.x, pose.y)
+    k = int(np.argmin(np.hypot(free[:, 0] - r, free[:, 1] - c)))
+    x, y = scene.grid.point(int(free[k, 0]), int(free[k, 1]))
+    return Pose(x, y, pose.yaw)
+
+
+@dataclass
+class EpisodeResult:
+    episode_id: str
+    task: str
+    task_split: str
+    scene_id: str
+    instruction: str
+    steps: int
+    path_length: float
+    collisions: int  # blocked moves into obstacles
+    success: float
+    spl: float | None = None
+    soft_spl: float | None = None
+    d0: float | None = None
+    d_end: float | None = None
+    called_stop: bool | None = None
+    following_steps: int | None = None
+    reference_length: int | None = None
+    target_collision: bool | None = None
+    lost: bool | None = None
+
+
+class Evaluator:
+    """Runs policies in closed loop. One Scene per apartment, one NMPC per evaluator (warm between steps)."""
+
+    def __init__(self, cfg: RolloutConfig | None = None, scene_cfg: SceneConfig | None = None):
+        self.cfg = cfg or RolloutConfig()
+        self.scene_cfg = scene_cfg
+        self._executors: dict[float, TrajectoryExecutor] = {}
+
+    def _executor(self, v_max: float) -> TrajectoryExecutor:
+        if v_max not in self._executors:
+            self._executors[v_max] = TrajectoryExecutor(UnicycleNMPC(NMPCConfig(v_max=v_max)))
+        ex = self._executors[v_max]
+        ex.reset()
+        return ex
+
+    def _drive(self, scene: Scene, executor: TrajectoryExecutor, pose: Pose, action: Action) -> tuple[Pose, float, int]:
+        """Execute one step of the plan; a move into an obstacle is blocked (the robot stays put)."""
+        traj = np.asarray(action.trajectory, dtype=float)
+        if traj.ndim != 2 or traj.shape[1] != 3 or not np.isfinite(traj).all():
+            return pose, 0.0, 0
+        length, blocked = 0.0, 0
+        for nxt in executor.execute(pose, traj, self.cfg.step_dt, self.cfg.step_dt):
+            if scene.grid.collides(nxt.x, nxt.y):
+                blocked = 1
+                executor.nmpc.reset()
+                break
+            length += math.hypot(nxt.x - pose.x, nxt.y - pose.y)
+            pose = nxt
+        return pose, length, blocked
+
+    def run_episode(self, scene: Scene, spec: EpisodeSpec, policy: Policy) -> EpisodeResult:
+        cfg, world = self.cfg, scene.world
+        for slot in range(len(world.labels) - len(scene.layout.instances)):
+            world.park_person(slot)
+        for person in spec.people:
+            world.dress_person(person.slot, person.shirt, person.pants, person.skin)
+        state: dict = {"pose": spec.start, "step": 0}
+        goal_image = None
+        if spec.task == "imagenav":
+            goal_image = with_goal_image(scene, spec).goal_image  # the goal photo, rendered as in the dataset
+        context = EpisodeContext(spec.task, spec.instruction, cfg.step_dt, goal_image, {
+            "scene": scene, "spec": spec, "pose": lambda: state["pose"], "step": lambda: state["step"]})
+        policy.reset(context)
+        if spec.task == "track":
+            return self._run_tracking(scene, spec, policy, state)
+        executor = self._executor(0.8)
+        observations: list[Observation] = []
+        metric = scene.goal_field(spec.goal.instance_ids)
+        d0 = scene.grid.distance(metric, spec.start.x, spec.start.y)
+        length, collisions, called_stop = 0.0, 0, False
+        max_steps = min(cfg.max_steps, MAX_STEPS[spec.task])
+        for k in range(max_steps):
+            state["step"] = k
+            rgb, _, _ = world.render(state["pose"], segmentation=False)
+            observations.append(Observation(k, k * cfg.step_dt, rgb))
+            action = policy.act(observations, spec.instruction)
+            if action.stop:
+                called_stop = True
+                break
+            state["pose"], moved, blocked = self._drive(scene, executor, state["pose"], action)
+            length += moved
+            collisions += blocked
+        pose = state["pose"]
+        d_end = scene.grid.distance(metric, pose.x, pose.y)
+        m: GoalMetrics = goal_metrics(called_stop, d0, d_end, length, SUCCESS_DISTANCE[spec.task])
+        return EpisodeResult(spec.episode_id, spec.task, spec.task_split, scene.scene_id, spec.instruction,
+                             len(observations), round(length, 4), collisions, m.success, m.spl, m.soft_spl,
+                             round(d0, 4), round(d_end, 4), called_stop)
+
+    def _run_tracking(self, scene: Scene, spec: EpisodeSpec, policy: Policy, state: dict) -> EpisodeResult:
+        cfg, world = self.cfg, scene.world
+        executor = self._executor(cfg.track_speed)
+        meter = TrackingMeter()
+        target = spec.people[0].path
+        reference = len(target)
+        cap = min(cfg.max_track_steps, MAX_STEPS["track"])
+        observations: list[Observation] = []
+        length, collisions, k = 0.0, 0, 0
+        slot = len(scene.layout.instances)  # the target's label index in the segmentation
+        for k in range(min(reference, cap)):
+            state["step"] = k
+            for person in spec.people:
+                x, y, yaw = person.path[min(k, len(person.path) - 1), :3]
+                world.set_person(person.slot, float(x), float(y), float(yaw))
+            pose = state["pose"]
+            rgb, _, seg = world.render(pose)
+            frac = world.pixel_fractions(seg).get(slot, 0.0)
+            observations.append(Observation(k, k * cfg.step_dt, rgb))
+            if not meter.update(math.hypot(target[k, 0] - pose.x, target[k, 1] - pose.y), frac):
+                break
+            if k == min(reference, cap) - 1:
+                break
+            action = policy.act(observations, spec.instruction)
+            state["pose"], moved, blocked = self._drive(scene, executor, pose, action)
+            length += moved
+            collisions += blocked
+        ended_early = meter.ended
+        result = meter.finish(target_finished=not ended_early and reference <= cap,
+                              step_cap_hit=not ended_early and reference > cap, reference_length=reference)
+        return EpisodeResult(spec.episode_id, spec.task, spec.task_split, scene.scene_id, spec.instruction,
+                             result.steps, round(length, 4), collisions, float(result.success),
+                             following_steps=result.following_steps, reference_length=reference,
+                             target_collision=result.collision, lost=result.lost)
+
+    def run(self, policy: Policy, task: str, episodes: int, seed: int, task_split: str | None = None,
+            scene_base: int = EVAL_SCENE_BASE, progress: Callable[[EpisodeResult], None] | None = None
+            ) -> list[EpisodeResult]:
+        """`episodes` episodes, EPISODES_PER_SCENE per apartment, apartments seeded from `seed`."""
+        if task not in TASKS:
+            raise ValueError(f"unknown task {task!r} (choose from {', '.join(TASKS)})")
+        if episodes < 1:
+            raise ValueError(f"episodes must be >= 1, got {episodes}")
+        results: list[EpisodeResult] = []
+        scene_index = 0
+        while len(results) < episodes:
+            scene = Scene.build(scene_base + seed * 1000 + scene_index, self.scene_cfg, self.cfg)
+            scene_index += 1
+            try:
+                want = min(EPISODES_PER_SCENE, episodes - len(results))
+                for spec in make_specs(scene, task, want, seed, self.cfg, task_split):
+                    results.append(self.run_episode(scene, spec, policy))
+                    if progress:
+                        progress(results[-1])
+            except EpisodeUnavailable:
+                continue
+            finally:
+                scene.close()
+        return results
+
+
+def aggregate(results: Sequence[EpisodeResult]) -> dict:
+    """The benchmark's figures: SR/SPL/SoftSPL for goal tasks, SR/TR/CR (TR pooled over steps) for tracking."""
+    if results and results[0].task == "track":
+        tr = [TrackingResult(bool(r.success), r.following_steps or 0, r.steps, bool(r.target_collision),
+                             bool(r.lost), r.reference_length or 0) for r in results]
+        return aggregate_tracking(tr)
+    gm = [GoalMetrics(r.success, r.spl or 0.0, r.soft_spl or 0.0, r.d0 or 0.0, r.d_end or 0.0, r.path_length)
+          for r in results]
+    return aggregate_goal(gm)
+
+
+def result_records(results: Sequence[EpisodeResult]) -> list[dict]:
+    return [{k: v for k, v in asdict(r).items() if v is not None} for r in results]
