@@ -46,7 +46,7 @@ CATEGORY_COLORS = {
     "chair": ("brown", "red", "blue", "black", "white", "green", "yellow"),
     "bed": ("white", "blue", "beige", "gray", "pink", "green"),
     "sofa": ("gray", "blue", "red", "brown", "green", "beige", "black"),
-    "toilet": ("white", "beige"),
+    "toilet": ("white", "white", "beige"),
     "tv_monitor": ("black", "gray", "white"),
     "plant": ("brown", "white", "orange", "gray", "blue"),  # the pot's colour
     "table": ("brown", "white", "black", "beige"),
@@ -131,11 +131,15 @@ def _sofa(hx, hy, c):
 
 
 def _toilet(hx, hy, c):
+    bowl_x = hx * 0.3
     return [
-        Part("cylinder", (0.16, 0.2), (hx * 0.25, 0, 0.2), c),
-        Part("ellipsoid", (0.22, 0.18, 0.06), (hx * 0.25, 0, 0.42), c),
-        Part("cylinder", (0.15, 0.015), (hx * 0.25, 0, 0.48), _shade(c, 0.85)),  # seat ring
-        Part("box", (0.1, hy, 0.2), (-hx + 0.1, 0, 0.62), c),  # tank
+        Part("cylinder", (0.11, 0.17), (bowl_x - 0.03, 0, 0.17), c),  # pedestal
+        Part("ellipsoid", (0.25, 0.19, 0.1), (bowl_x, 0, 0.36), c),  # bowl
+        Part("ellipsoid", (0.19, 0.14, 0.012), (bowl_x + 0.01, 0, 0.45), (0.55, 0.7, 0.8)),  # water
+        Part("box", (0.015, 0.17, 0.2), (-hx + 0.23, 0, 0.66), _shade(c, 0.92)),  # raised lid
+        Part("box", (0.1, hy, 0.22), (-hx + 0.1, 0, 0.62), c),  # tank
+        Part("box", (0.11, hy + 0.01, 0.015), (-hx + 0.1, 0, 0.85), _shade(c, 0.88)),  # tank lid
+        Part("cylinder", (0.02, 0.01), (-hx + 0.1, hy * 0.5, 0.87), METAL),  # flush button
     ]
 
 

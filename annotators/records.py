@@ -1,0 +1,124 @@
+"""Small records exchanged between the pipeline, the annotators and the filters.
+
+The pipeline turns a step into an `AnnotationRequest`; an annotator answers with an `AnnotationResponse` holding
+untrusted text; `annotators.parse.parse_response` turns that text into a `ParsedResponse`. Filters judge the
+triple. Nothing here knows about the pipeline that moves these records around.
+"""
+
+from __future__ import annotations
+
+import math
+import re
+from dataclasses import dataclass
+
+import numpy as np
+
+from sim.records import StepFacts
+
+FORWARD, TURN_LEFT, TURN_RIGHT, STOP = "forward", "turn left", "turn right", "stop"
+MANOEUVRES = (FORWARD, TURN_LEFT, TURN_RIGHT, STOP)
+
+# A waypoint this close to the robot counts as standing still; a heading change beyond the turn angle is a turn.
+_STILL_METRES = 0.05
+_TURN_DEG = 15.0
+_LOOKAHEAD_WAYPOINTS = 2
+
+
+def expert_manoeuvre(trajectory: np.ndarray, stop: bool) -> str:
+    """The expert's next manoeuvre in words, read from the trajectory label (robot frame, x ahead, y left)."""
+    if stop or len(trajectory) == 0:
+        return STOP
+    ahead = trajectory[:_LOOKAHEAD_WAYPOINTS]
+    end_x, end_y, end_theta = (float(v) for v in ahead[-1])
+    if math.hypot(end_x, end_y) < _STILL_METRES and abs(math.degrees(end_theta)) < _TURN_DEG:
+        return STOP
+    heading_deg = math.degrees(end_theta)
+    if heading_deg > _TURN_DEG:
+        return TURN_LEFT
+    if heading_deg < -_TURN_DEG:
+        return TURN_RIGHT
+    return FORWARD
+
+
+# Object nouns the grounding check recognises, each mapped to the simulator's canonical category.
+OBJECT_VOCABULARY: dict[str, str] = {
+    **{c: c for c in ("chair", "bed", "sofa", "toilet", "plant", "table", "refrigerator", "sink", "bookshelf",
+                      "lamp", "microwave", "person")},
+    "tv_monitor": "tv_monitor", "tv monitor": "tv_monitor", "tv": "tv_monitor", "television": "tv_monitor",
+    "monitor": "tv_monitor",
+    "washing_machine": "washing_machine", "washing machine": "washing_machine", "washer": "washing_machine",
+    "laundry machine": "washing_machine",
+    "trash_bin": "trash_bin", "trash bin": "trash_bin", "garbage can": "trash_bin", "waste bin": "trash_bin",
+    "armchair": "chair", "stool": "chair", "armless chair": "chair",
+    "mattress": "bed", "couch": "sofa", "settee": "sofa", "lavatory": "toilet", "wc": "toilet",
+    "potted plant": "plant", "houseplant": "plant", "flower pot": "plant",
+    "desk": "table", "dining table": "table", "fridge": "refrigerator", "washbasin": "sink",
+    "bookcase": "bookshelf", "shelf": "bookshelf", "floor lamp": "lamp", "microwave oven": "microwave",
+    "oven": "microwave", "man": "person", "woman": "person", "people": "person",
+}
+_OBJECT_PATTERN = re.compile(
+    r"\b("
+    + "|".join(sorted((re.escape(w) for w in OBJECT_VOCABULARY), key=len, reverse=True))
+    + r")(?:e?s)?\b",
+    re.IGNORECASE,
+)
+
+
+def named_categories(text: str) -> set[str]:
+    """Canonical categories of the object nouns that appear in `text`."""
+    return {OBJECT_VOCABULARY[m.group(1).lower()] for m in _OBJECT_PATTERN.finditer(text)}
+
+
+def category_phrase(category: str) -> str:
+    """How a canonical category is written in prose ("tv_monitor" -> "tv monitor")."""
+    return category.replace("_", " ")
+
+
+@dataclass(frozen=True)
+class AnnotatorIdentity:
+    name: str
+    version: str
+    model: str
+    prompt_template_hash: str
+
+    @property
+    def label(self) -> str:
+        return f"{self.name}@{self.version}:{self.model}"
+
+
+@dataclass(frozen=True)
+class AnnotationRequest:
+    """The composite prompt for one step, plus the privileged context filters and offline annotators use."""
+
+    request_id: str  # the step's sample_id
+    episode_id: str
+    step: int
+    task: str
+    instruction: str
+    goal_category: str
+    goal_description: str
+    frames: tuple[np.ndarray, ...]  # the most recent frames, oldest first, current frame last
+    goal_image: np.ndarray | None
+    memory: str  # prior linguistic memory of the episode
+    trajectory: np.ndarray  # (n, 3) expert waypoints in the robot frame
+    manoeuvre: str  # the expert's next manoeuvre, one of MANOEUVRES
+    prompt: str  # the full text prompt (instruction, memory, trajectory, format requirements)
+    facts: StepFacts
+    seen_before: tuple[str, ...]  # categories visible at earlier steps of the episode
+    seed: int  # for annotators that vary their phrasing
+
+
+@dataclass(frozen=True)
+class AnnotationResponse:
+    request_id: str
+    text: str  # raw model output; untrusted
+    error: str | None = None  # set when the annotator failed; the text is then not content
+
+
+@dataclass(frozen=True)
+class ParsedResponse:
+    think: str | None  # None when the tag pair is missing
+    summary: str | None
+    decision: str | None  # the manoeuvre stated on the reasoning's "Decision:" line
+    goal_visible: bool | None  # the goal status stated on the reasoning's "Goal:" line
+    problems: tuple[str, ...]  # structural problems found while parsing, e.g. "unbalanced_tags"

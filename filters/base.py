@@ -1,0 +1,94 @@
+"""Filter interface and registry: each filter scores an annotation, then thresholds the score.
+
+A filter never drops silently: `judge` returns a `Verdict` with keep/drop, a reason from the filter's declared
+reasons, the score and the threshold it was compared with, so thresholds can be retuned offline.
+"""
+
+from __future__ import annotations
+
+from abc import ABC, abstractmethod
+from dataclasses import dataclass
+from typing import Any, ClassVar
+
+from annotators.records import AnnotationRequest, AnnotationResponse, ParsedResponse
+
+
+@dataclass(frozen=True)
+class Annotation:
+    """What a filter judges: the request, the raw response and its parse."""
+
+    request: AnnotationRequest
+    response: AnnotationResponse
+    parsed: ParsedResponse
+
+
+@dataclass(frozen=True)
+class Measurement:
+    score: float
+    detail: str = ""  # what the score was computed from, for the ledger
+
+
+@dataclass(frozen=True)
+class NoOptions:
+    pass
+
+
+@dataclass(frozen=True)
+class Verdict:
+    filter: str
+    keep: bool
+    reason: str | None
+    score: float
+    detail: str = ""
+
+
+class Filter(ABC):
+    """Score-then-threshold filter. Subclasses set `name`, `reasons`, `Options`, and implement the two steps:
+    `measure` computes a score; `threshold` maps the score to None (keep) or one of `reasons` (drop)."""
+
+    name: ClassVar[str]
+    reasons: ClassVar[tuple[str, ...]]
+    Options: ClassVar[type]
+
+    def __init__(self, options: Any) -> None:
+        self.options = options
+
+    @abstractmethod
+    def measure(self, annotation: Annotation) -> Measurement: ...
+
+    @abstractmethod
+    def threshold(self, score: float, annotation: Annotation) -> str | None: ...
+
+    def judge(self, annotation: Annotation) -> Verdict:
+        measured = self.measure(annotation)
+        reason = self.threshold(measured.score, annotation)
+        return Verdict(self.name, reason is None, reason, measured.score, measured.detail)
+
+
+_REGISTRY: dict[str, type[Filter]] = {}
+
+
+def register_filter(cls: type[Filter]) -> type[Filter]:
+    if cls.name in _REGISTRY:
+        raise ValueError(f"filter {cls.name!r} registered twice")
+    _REGISTRY[cls.name] = cls
+    return cls
+
+
+def filter_names() -> tuple[str, ...]:
+    _load_builtin_filters()
+    return tuple(sorted(_REGISTRY))
+
+
+def filter_class(name: str) -> type[Filter]:
+    _load_builtin_filters()
+    return _REGISTRY[name]
+
+
+def build_filter(name: str, options: Any) -> Filter:
+    return filter_class(name)(options)
+
+
+def _load_builtin_filters() -> None:
+    import filters.agreement  # noqa: F401  (modules register their filters)
+    import filters.rules  # noqa: F401

@@ -1,0 +1,293 @@
+"""`build`: plan work units, run the pending ones, then assemble shards, ledger, card and manifest.
+
+Resume: a unit with a marker carrying this recipe's hash is not run again. Assembly is deterministic (units in
+plan order, whatever order they finished in), so an interrupted-then-resumed build has the same content hash as
+an uninterrupted one. An output directory built from another recipe is refused unless `overwrite`.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import importlib.metadata
+import json
+import shutil
+import subprocess
+import time
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from annotators import build_annotator
+from filters import filter_class
+from navdata.executors import make_executor
+from navdata.fsutil import write_json_atomic, write_text_atomic
+from navdata.manifest import (
+    FORMAT,
+    LEDGER,
+    MANIFEST,
+    content_hash,
+    dataset_facts,
+    file_entry,
+    ledger_reasons,
+    selected_ratio,
+)
+from navdata.plan import WorkUnit, plan_units
+from navdata.recipe import Recipe, recipe_hash, recipe_to_dict
+from navdata.shards import (
+    DATA_DIR,
+    EPISODES_DIR,
+    SPLITS,
+    EpisodeSlice,
+    dataset_card,
+    write_episode_file,
+    write_step_shards,
+)
+from navdata.stages import Counters
+from navdata.units import EpisodeSource, UnitJob, UnitPaths, read_marker, run_unit, sim_episodes
+
+WORK_DIR = ".work"
+BUILD_STATE = f"{WORK_DIR}/build.json"
+OWNED_PATHS = (DATA_DIR, EPISODES_DIR, "ledger", WORK_DIR, MANIFEST, "README.md")
+_REPO = Path(__file__).resolve().parent.parent
+
+
+class BuildRefused(Exception):
+    """The output directory cannot be used for this build (one line for the user)."""
+
+
+@dataclass
+class BuildOutcome:
+    manifest: dict[str, Any]
+    units_run: int
+    units_resumed: int
+    already_complete: bool = False
+
+
+def _recorded_hash(out: Path) -> str | None:
+    for name in (MANIFEST, BUILD_STATE):
+        try:
+            return json.loads((out / name).read_text())["recipe_hash"]
+        except (FileNotFoundError, json.JSONDecodeError, KeyError):
+            continue
+    return None
+
+
+def prepare_out_dir(out: Path, digest: str, overwrite: bool) -> None:
+    """Refuse a directory holding another build (or other files) unless `overwrite`, which removes only the
+    paths a build writes."""
+    if out.exists() and not out.is_dir():
+        raise BuildRefused(f"{out}: exists and is not a directory")
+    recorded = _recorded_hash(out) if out.exists() else None
+    foreign = out.exists() and recorded is None and any(out.iterdir())
+    if overwrite and (foreign or (recorded is not None and recorded != digest)):
+        for name in OWNED_PATHS:
+            target = out / name
+            if target.is_dir():
+                shutil.rmtree(target)
+            else:
+                target.unlink(missing_ok=True)
+    elif recorded is not None and recorded != digest:
+        raise BuildRefused(f"{out}: holds a build of a different recipe (hash {recorded[:12]}); "
+                           "pass --overwrite to replace it")
+    elif foreign:
+        raise BuildRefused(f"{out}: not empty and not a navdata build; pass --overwrite or choose another --out")
+    (out / WORK_DIR).mkdir(parents=True, exist_ok=True)
+    if not (out / BUILD_STATE).exists():
+        write_json_atomic(out / BUILD_STATE, {"recipe_hash": digest})
+
+
+def package_provenance() -> dict[str, Any]:
+    try:
+        version = importlib.metadata.version("nav-adacot")
+    except importlib.metadata.PackageNotFoundError:
+        import tomllib
+
+        version = tomllib.loads((_REPO / "pyproject.toml").read_text())["project"]["version"]
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(["git", "-C", str(_REPO), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    status = git("status", "--porcelain")
+    return {"package": "nav-adacot", "version": version, "git_commit": git("rev-parse", "HEAD"),
+            "git_dirty": None if status is None else bool(status)}
+
+
+class _Progress:
+    """One bar per stage, advanced as units finish."""
+
+    def __init__(self, episodes: int, enabled: bool) -> None:
+        options = {"disable": not enabled, "dynamic_ncols": True, "leave": True}
+        self.bars = {
+            "episodes": tqdm(total=episodes, desc="rollout episodes", unit="ep", **options),
+            "steps": tqdm(desc="steps", unit="step", **options),
+            "selected": tqdm(desc="think selection", unit="step", **options),
+            "kept": tqdm(desc="annotations kept", unit="cot", **options),
+        }
+
+    def advance(self, marker: dict[str, Any]) -> None:
+        stages = marker["stages"]
+        self.bars["episodes"].update(stages["episodes"]["forwarded"])
+        self.bars["steps"].update(stages["steps"]["forwarded"])
+        self.bars["selected"].update(stages["think_selection"].get("selected", 0))
+        self.bars["kept"].update(stages["memory"]["forwarded"])
+
+    def close(self) -> None:
+        for bar in self.bars.values():
+            bar.close()
+
+
+def build(
+    recipe: Recipe,
+    out: Path,
+    *,
+    workers: int = 1,
+    overwrite: bool = False,
+    progress: bool = True,
+    source: EpisodeSource = sim_episodes,
+) -> BuildOutcome:
+    started = time.perf_counter()
+    out = Path(out).resolve()
+    digest = recipe_hash(recipe)
+    prepare_out_dir(out, digest, overwrite)
+    if _recorded_hash(out) == digest and (out / MANIFEST).exists():
+        manifest = json.loads((out / MANIFEST).read_text())
+        return BuildOutcome(manifest, 0, 0, already_complete=True)
+    work_dir = out / WORK_DIR
+    units = plan_units(recipe)
+    markers = {u.unit_id: m for u in units if (m := read_marker(work_dir, u.unit_id, digest)) is not None}
+    pending = [UnitJob(recipe, digest, u, work_dir, source) for u in units if u.unit_id not in markers]
+    bars = _Progress(sum(u.count for u in units), progress)
+    for marker in markers.values():
+        bars.advance(marker)
+    try:
+        for marker in make_executor(workers).map_unordered(run_unit, pending):
+            markers[marker["unit"]["unit_id"]] = marker
+            bars.advance(marker)
+    finally:
+        bars.close()
+    manifest = assemble(out, recipe, digest, units, markers, workers, time.perf_counter() - started)
+    return BuildOutcome(manifest, len(pending), len(units) - len(pending))
+
+
+def _sum_stages(markers: list[dict[str, Any]]) -> dict[str, dict[str, int]]:
+    totals: dict[str, Counters] = {}
+    for marker in markers:
+        for name, counters in marker["stages"].items():
+            totals.setdefault(name, Counters()).add(Counters.from_dict(counters))
+    return {name: c.as_dict() for name, c in totals.items()}
+
+
+def _remove_stale(directory: Path, keep: set[Path]) -> None:
+    for path in directory.glob("*.parquet"):
+        if path not in keep:
+            path.unlink()
+
+
+def assemble(
+    out: Path, recipe: Recipe, digest: str, units: list[WorkUnit], markers: dict[str, dict[str, Any]],
+    workers: int, build_seconds: float,
+) -> dict[str, Any]:
+    """Write shards, episode files, ledger, card and manifest from the finished units, in plan order."""
+    assemble_started = time.perf_counter()
+    work_dir = out / WORK_DIR
+    ordered = [markers[u.unit_id] for u in units]
+    step_files, episode_files = [], []
+    for split in SPLITS:
+        split_units = [u for u in units if u.split == split]
+        slices = []
+        for unit in split_units:
+            start = 0
+            for _, rows in markers[unit.unit_id]["episodes"]:
+                slices.append(EpisodeSlice(UnitPaths.of(work_dir, unit.unit_id).steps, start, rows))
+                start += rows
+        if not slices:
+            continue
+        step_files += write_step_shards(split, slices, out, recipe.shards.max_rows, recipe.shards.row_group_rows)
+        episode_files.append(write_episode_file(
+            split, [UnitPaths.of(work_dir, u.unit_id).episodes for u in split_units], out,
+            recipe.shards.row_group_rows))
+    _remove_stale(out / DATA_DIR, set(step_files))
+    _remove_stale(out / EPISODES_DIR, set(episode_files))
+    ledger = out / LEDGER
+    write_text_atomic(ledger, "".join(UnitPaths.of(work_dir, u.unit_id).ledger.read_text() for u in units))
+
+    files = {
+        "data": [file_entry(out, p) | {"split": p.name.split("-")[0]} for p in step_files],
+        "episodes": [file_entry(out, p) | {"split": p.name.split("-")[0]} for p in episode_files],
+        "ledger": [file_entry(out, ledger) | {"lines": sum(ledger_reasons(ledger).values())}],
+    }
+    facts = dataset_facts(out, [e["path"] for e in files["data"]])
+    stages = _sum_stages(ordered)
+    selected = stages["think_selection"].get("selected", 0)
+    facts["selected_ratio"] = selected_ratio(selected, facts)
+    unit_seconds: Counter[str] = Counter()
+    for marker in ordered:
+        unit_seconds.update(marker["seconds"])
+    annotator = build_annotator(recipe.annotator.name, recipe.annotator.options).identity
+    manifest = {
+        "format": FORMAT,
+        "name": recipe.name,
+        "recipe": recipe_to_dict(recipe),
+        "recipe_hash": digest,
+        "provenance": package_provenance(),
+        "seeds": {
+            "recipe": recipe.seed,
+            "scenes": recipe.scenes.seed,
+            "units": {u.unit_id: {"scene_seed": u.scene_seed, "rollout_seed": u.seed} for u in units},
+        },
+        "annotator": dataclasses.asdict(annotator),
+        "filters": [
+            {"name": f.name, "thresholds": recipe_to_dict(f.options), "reasons": list(filter_class(f.name).reasons)}
+            for f in recipe.filters
+        ],
+        "stages": stages,
+        "dataset": facts,
+        "files": files,
+        "content_hash": content_hash(files["data"] + files["episodes"]),
+        "timings": {
+            "workers": workers,
+            "build_seconds": round(build_seconds + time.perf_counter() - assemble_started, 3),
+            "assemble_seconds": round(time.perf_counter() - assemble_started, 3),
+            "unit_seconds_by_stage": {k: round(v, 3) for k, v in sorted(unit_seconds.items())},
+        },
+    }
+    splits = list(facts["splits"])
+    write_text_atomic(out / "README.md", dataset_card(recipe.name, splits, summary_table(manifest).splitlines()))
+    write_json_atomic(out / MANIFEST, manifest)
+    shutil.rmtree(work_dir / "units", ignore_errors=True)
+    return manifest
+
+
+def _human_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GiB"
+
+
+def summary_table(manifest: dict[str, Any]) -> str:
+    data = manifest["dataset"]
+    files = manifest["files"]
+    size = sum(e["bytes"] for group in files.values() for e in group)
+    rows = [
+        ("steps", f"{data['steps']}"),
+        ("episodes", f"{data['episodes']}"),
+        ("splits", ", ".join(f"{s} {v['steps']} steps / {v['scenes']} scenes" for s, v in data["splits"].items())),
+        ("think selected", f"{data['selected_ratio']:.1%}"),
+        ("think ratio (kept CoT)", f"{data['think_ratio']:.1%} ({data['think_steps']} steps)"),
+        ("drops", ", ".join(f"{r} {n}" for r, n in data["drops"].items()) or "none"),
+        ("shards", f"{len(files['data'])} step + {len(files['episodes'])} episode files"),
+        ("size", _human_bytes(size)),
+        ("time", f"{manifest['timings']['build_seconds']:.1f} s ({manifest['timings']['workers']} workers)"),
+        ("content hash", manifest["content_hash"][:16]),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"| {k.ljust(width)} | {v} |" for k, v in rows)

@@ -1,0 +1,346 @@
+"""Recipes: YAML build descriptions, validated into typed, frozen dataclasses.
+
+Every problem is reported as one line naming the key path, e.g. `tasks.objectnav.share: must be > 0`.
+The resolved recipe (all defaults filled in) is what gets hashed, stored in the manifest and compared on resume.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+import json
+import types
+import typing
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from annotators import annotator_class, annotator_names
+from filters import filter_class, filter_names
+from sim.records import TASK_SPLITS, TASKS
+
+THINK_TRIGGERS = (
+    "episode_start",
+    "goal_first_visible",
+    "new_room",
+    "revisit",
+    "doorway",
+    "branch",
+    "target_occluded",
+    "distractor_close",
+    "stop",
+)
+CAMERA_PRESETS = ("habitat", "go2")
+
+
+class RecipeError(ValueError):
+    """A problem in a recipe, as one line naming the key path."""
+
+
+def _check(condition: bool, message: str) -> None:
+    if not condition:
+        raise ValueError(message)
+
+
+@dataclass(frozen=True)
+class ScenesSpec:
+    count: int
+    seed: int = 0
+    min_rooms: int = 3
+    max_rooms: int = 8
+    room_min_size: float = 2.6
+    room_max_size: float = 5.5
+
+    def __post_init__(self) -> None:
+        _check(self.count > 0, "count: must be > 0")
+        _check(self.min_rooms >= 1, "min_rooms: must be >= 1")
+        _check(self.max_rooms >= self.min_rooms, "max_rooms: must be >= min_rooms")
+        _check(self.room_min_size > 0, "room_min_size: must be > 0")
+        _check(self.room_max_size >= self.room_min_size, "room_max_size: must be >= room_min_size")
+
+
+@dataclass(frozen=True)
+class TaskSpec:
+    share: float  # relative share of episodes
+    task_split: str | None = None  # ovon: seen/synonym/unseen, track: stt/dt/at; None draws one per episode
+
+    def __post_init__(self) -> None:
+        _check(self.share > 0, "share: must be > 0")
+
+
+@dataclass(frozen=True)
+class CameraSpec:
+    preset: str = "habitat"
+    width: int = 224
+    height: int = 224
+
+    def __post_init__(self) -> None:
+        _check(self.preset in CAMERA_PRESETS, f"preset: must be one of {', '.join(CAMERA_PRESETS)}")
+        _check(16 <= self.width <= 4096, "width: must be in [16, 4096]")
+        _check(16 <= self.height <= 4096, "height: must be in [16, 4096]")
+
+
+@dataclass(frozen=True)
+class TrajectorySpec:
+    step_spacing: float = 0.25  # metres between steps
+    turn_step_deg: float = 30.0
+    horizon: int = 8  # waypoints per trajectory label
+
+    def __post_init__(self) -> None:
+        _check(self.step_spacing > 0, "step_spacing: must be > 0")
+        _check(0 < self.turn_step_deg <= 180, "turn_step_deg: must be in (0, 180]")
+        _check(self.horizon >= 1, "horizon: must be >= 1")
+
+
+@dataclass(frozen=True)
+class ThinkSpec:
+    target_ratio: float = 0.16  # share of steps that get <think_on>
+    triggers: tuple[str, ...] = THINK_TRIGGERS  # in priority order when the budget is short
+    fill_to_target: bool = True  # top up with evenly spaced steps when triggers fall short of the ratio
+    distractor_close_m: float = 1.5
+
+    def __post_init__(self) -> None:
+        _check(0 <= self.target_ratio <= 1, "target_ratio: must be in [0, 1]")
+        for trigger in self.triggers:
+            known = ", ".join(THINK_TRIGGERS)
+            _check(trigger in THINK_TRIGGERS, f"triggers: unknown trigger {trigger!r} (known: {known})")
+        _check(len(set(self.triggers)) == len(self.triggers), "triggers: listed twice")
+        _check(self.distractor_close_m > 0, "distractor_close_m: must be > 0")
+
+
+@dataclass(frozen=True)
+class ComponentSpec:
+    """A registered annotator or filter chosen by name, with its typed options."""
+
+    name: str
+    options: Any
+
+
+@dataclass(frozen=True)
+class MemorySpec:
+    max_entries: int = 8  # kept summaries carried forward in an episode's memory
+
+    def __post_init__(self) -> None:
+        _check(self.max_entries >= 1, "max_entries: must be >= 1")
+
+
+@dataclass(frozen=True)
+class SplitsSpec:
+    """Share of scenes per split; a scene belongs to exactly one split."""
+
+    train: float = 0.8
+    val: float = 0.1
+    test: float = 0.1
+
+    def __post_init__(self) -> None:
+        for name in ("train", "val", "test"):
+            _check(getattr(self, name) >= 0, f"{name}: must be >= 0")
+        _check(self.train > 0, "train: must be > 0")
+
+
+@dataclass(frozen=True)
+class ShardSpec:
+    max_rows: int = 5000  # steps per shard, never splitting an episode
+    row_group_rows: int = 256
+    jpeg_quality: int = 90
+
+    def __post_init__(self) -> None:
+        _check(self.max_rows >= 1, "max_rows: must be >= 1")
+        _check(self.row_group_rows >= 1, "row_group_rows: must be >= 1")
+        _check(1 <= self.jpeg_quality <= 100, "jpeg_quality: must be in [1, 100]")
+
+
+@dataclass(frozen=True)
+class WorkSpec:
+    episodes_per_unit: int = 8  # a work unit is one scene x task batch; the resume granularity
+    annotation_batch: int = 8  # episodes labelled in lockstep, one request per episode per annotator call
+
+    def __post_init__(self) -> None:
+        _check(self.episodes_per_unit >= 1, "episodes_per_unit: must be >= 1")
+        _check(self.annotation_batch >= 1, "annotation_batch: must be >= 1")
+
+
+@dataclass(frozen=True)
+class Recipe:
+    name: str
+    seed: int
+    scenes: ScenesSpec
+    episodes_per_scene: int
+    tasks: dict[str, TaskSpec]
+    annotator: ComponentSpec
+    filters: tuple[ComponentSpec, ...]
+    camera: CameraSpec = field(default_factory=CameraSpec)
+    trajectory: TrajectorySpec = field(default_factory=TrajectorySpec)
+    think: ThinkSpec = field(default_factory=ThinkSpec)
+    memory: MemorySpec = field(default_factory=MemorySpec)
+    splits: SplitsSpec = field(default_factory=SplitsSpec)
+    shards: ShardSpec = field(default_factory=ShardSpec)
+    work: WorkSpec = field(default_factory=WorkSpec)
+    limit_episodes: int | None = None  # cap on the total episodes (the CLI's --limit-episodes)
+
+    def __post_init__(self) -> None:
+        _check(bool(self.name), "name: must not be empty")
+        _check(self.episodes_per_scene >= 1, "episodes_per_scene: must be >= 1")
+        _check(bool(self.tasks), "tasks: name at least one task")
+        _check(self.limit_episodes is None or self.limit_episodes >= 1, "limit_episodes: must be >= 1")
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Conversion from plain YAML data to the dataclasses, with key paths in every error.
+
+
+def _join(path: str, key: str) -> str:
+    return f"{path}.{key}" if path else key
+
+
+def _type_name(hint: Any) -> str:
+    return getattr(hint, "__name__", str(hint))
+
+
+def _convert(value: Any, hint: Any, path: str) -> Any:
+    origin, args = typing.get_origin(hint), typing.get_args(hint)
+    if origin in (typing.Union, types.UnionType):
+        if value is None and type(None) in args:
+            return None
+        (inner,) = [a for a in args if a is not type(None)]
+        return _convert(value, inner, path)
+    if dataclasses.is_dataclass(hint):
+        return _to_dataclass(value, hint, path)
+    if origin is tuple:
+        if not isinstance(value, list):
+            raise RecipeError(f"{path}: must be a list")
+        return tuple(_convert(item, args[0], f"{path}[{i}]") for i, item in enumerate(value))
+    if origin is dict:
+        if not isinstance(value, dict):
+            raise RecipeError(f"{path}: must be a mapping")
+        return {str(k): _convert(v, args[1], _join(path, str(k))) for k, v in value.items()}
+    if hint is bool:
+        if not isinstance(value, bool):
+            raise RecipeError(f"{path}: must be true or false")
+        return value
+    if hint is int:
+        if isinstance(value, bool) or not isinstance(value, int):
+            raise RecipeError(f"{path}: must be an integer")
+        return value
+    if hint is float:
+        if isinstance(value, bool) or not isinstance(value, int | float):
+            raise RecipeError(f"{path}: must be a number")
+        return float(value)
+    if hint is str:
+        if not isinstance(value, str):
+            raise RecipeError(f"{path}: must be a string")
+        return value
+    raise TypeError(f"{path}: unsupported recipe type {_type_name(hint)}")
+
+
+def _to_dataclass(value: Any, cls: type, path: str, resolved: dict[str, Any] | None = None) -> Any:
+    """Build `cls` from a mapping; `resolved` holds fields the caller has already converted."""
+    resolved = resolved or {}
+    if value is None:
+        value = {}
+    if not isinstance(value, dict):
+        raise RecipeError(f"{path or 'recipe'}: must be a mapping")
+    hints = typing.get_type_hints(cls)
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for key in value:
+        if key not in fields:
+            raise RecipeError(f"{_join(path, str(key))}: unknown key (known: {', '.join(fields)})")
+    kwargs = dict(resolved)
+    for name, f in fields.items():
+        if name in resolved:
+            continue
+        if name in value:
+            kwargs[name] = _convert(value[name], hints[name], _join(path, name))
+        elif f.default is dataclasses.MISSING and f.default_factory is dataclasses.MISSING:
+            raise RecipeError(f"{_join(path, name)}: required")
+    try:
+        return cls(**kwargs)
+    except ValueError as error:
+        raise RecipeError(f"{_join(path, str(error))}") from None
+
+
+def _component(value: Any, path: str, kind: str, names: tuple[str, ...], options_of: Any) -> ComponentSpec:
+    if isinstance(value, str):
+        value = {"name": value}
+    if not isinstance(value, dict):
+        raise RecipeError(f"{path}: must be a name or a mapping with name and options")
+    for key in value:
+        if key not in ("name", "options"):
+            raise RecipeError(f"{_join(path, str(key))}: unknown key (known: name, options)")
+    name = value.get("name")
+    if not isinstance(name, str):
+        raise RecipeError(f"{_join(path, 'name')}: required, a string")
+    if name not in names:
+        raise RecipeError(f"{_join(path, 'name')}: unknown {kind} {name!r} (known: {', '.join(names)})")
+    return ComponentSpec(name, _to_dataclass(value.get("options"), options_of(name), _join(path, "options")))
+
+
+def parse_recipe(data: Any) -> Recipe:
+    """Validate plain data (as loaded from YAML or a manifest) into a Recipe; raises RecipeError."""
+    if not isinstance(data, dict):
+        raise RecipeError("recipe: must be a mapping")
+    data = dict(data)
+    annotator = _component(data.pop("annotator", "privileged"), "annotator", "annotator", annotator_names(),
+                           lambda n: annotator_class(n).Options)
+    raw_filters = data.pop("filters", [])
+    if not isinstance(raw_filters, list):
+        raise RecipeError("filters: must be a list")
+    chosen = tuple(
+        _component(item, f"filters[{i}]", "filter", filter_names(), lambda n: filter_class(n).Options)
+        for i, item in enumerate(raw_filters)
+    )
+    duplicated = [c.name for i, c in enumerate(chosen) if c.name in {d.name for d in chosen[:i]}]
+    if duplicated:
+        raise RecipeError(f"filters: {duplicated[0]!r} listed twice")
+    raw_tasks = data.get("tasks")
+    if isinstance(raw_tasks, dict):
+        for task in raw_tasks:
+            if task not in TASKS:
+                raise RecipeError(f"tasks.{task}: unknown task (known: {', '.join(TASKS)})")
+    recipe = _to_dataclass(data, Recipe, "", {"annotator": annotator, "filters": chosen})
+    for task, spec in recipe.tasks.items():
+        if spec.task_split is not None and spec.task_split not in TASK_SPLITS[task]:
+            raise RecipeError(f"tasks.{task}.task_split: must be one of {', '.join(TASK_SPLITS[task])} or null")
+    return recipe
+
+
+def load_recipe(path: str | Path) -> Recipe:
+    path = Path(path)
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise RecipeError(f"{path}: file not found") from None
+    except OSError as error:
+        raise RecipeError(f"{path}: cannot read ({error.strerror})") from None
+    try:
+        data = yaml.safe_load(text)
+    except yaml.YAMLError as error:
+        mark = getattr(error, "problem_mark", None)
+        where = f" at line {mark.line + 1}" if mark else ""
+        raise RecipeError(f"{path}: invalid YAML{where}") from None
+    return parse_recipe(data)
+
+
+def recipe_to_dict(recipe: Recipe) -> dict[str, Any]:
+    """Plain JSON-able data; `parse_recipe(recipe_to_dict(r)) == r`."""
+
+    def plain(value: Any) -> Any:
+        if dataclasses.is_dataclass(value):
+            return {f.name: plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+        if isinstance(value, dict):
+            return {k: plain(v) for k, v in value.items()}
+        if isinstance(value, tuple | list):
+            return [plain(v) for v in value]
+        return value
+
+    return plain(recipe)
+
+
+def canonical_json(data: Any) -> str:
+    return json.dumps(data, sort_keys=True, separators=(",", ":"))
+
+
+def recipe_hash(recipe: Recipe) -> str:
+    return hashlib.sha256(canonical_json(recipe_to_dict(recipe)).encode()).hexdigest()

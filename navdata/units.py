@@ -1,0 +1,187 @@
+"""Running one work unit: rollouts -> steps -> think selection -> labeling -> unit part files + marker.
+
+A unit writes its part files atomically and its completion marker (carrying the recipe hash) last, so a unit
+either finished completely or is redone from scratch on resume.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+from collections.abc import Callable, Iterable, Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, TypeVar
+
+import pyarrow as pa
+import pyarrow.parquet as pq
+
+from annotators import build_annotator
+from filters import Annotation, Verdict, build_filter
+from navdata.fsutil import atomic_path, write_json_atomic, write_text_atomic
+from navdata.plan import WorkUnit
+from navdata.recipe import Recipe
+from navdata.shards import EPISODE_SCHEMA, STEP_SCHEMA, episode_row, step_table
+from navdata.stages import Labeling, StepExpansion, ThinkSelection
+from sim.records import Episode
+
+EpisodeSource = Callable[[Recipe, WorkUnit], Iterable[Episode]]
+T = TypeVar("T")
+
+
+def sim_episodes(recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
+    """Expert rollouts from the MuJoCo simulator."""
+    from navdata.headless import configure_headless_rendering
+
+    configure_headless_rendering()
+    from sim.layout import SceneConfig
+    from sim.rollout import RolloutConfig, rollout_episodes
+
+    scenes, camera, trajectory = recipe.scenes, recipe.camera, recipe.trajectory
+    yield from rollout_episodes(
+        unit.scene_seed,
+        unit.task,
+        unit.count,
+        seed=unit.seed,
+        scene=SceneConfig(scenes.min_rooms, scenes.max_rooms, scenes.room_min_size, scenes.room_max_size),
+        rollout=RolloutConfig(
+            camera=camera.preset, width=camera.width, height=camera.height, depth=False,
+            step_spacing=trajectory.step_spacing, turn_step_deg=trajectory.turn_step_deg,
+            horizon=trajectory.horizon,
+        ),
+        task_split=unit.task_split,
+        split=unit.split,
+    )
+
+
+@dataclass(frozen=True)
+class UnitPaths:
+    steps: Path
+    episodes: Path
+    ledger: Path
+    marker: Path
+
+    @classmethod
+    def of(cls, work_dir: Path, unit_id: str) -> UnitPaths:
+        base = work_dir / "units" / unit_id
+        return cls(*(base.with_name(f"{unit_id}.{suffix}") for suffix in
+                     ("steps.parquet", "episodes.parquet", "ledger.jsonl", "done.json")))
+
+
+@dataclass(frozen=True)
+class UnitJob:
+    recipe: Recipe
+    recipe_hash: str
+    unit: WorkUnit
+    work_dir: Path
+    source: EpisodeSource = sim_episodes
+
+
+class _Stopwatch:
+    """Inclusive seconds spent producing each stage's items (a stage's time includes the stages before it)."""
+
+    def __init__(self) -> None:
+        self.inclusive: dict[str, float] = {}
+
+    def wrap(self, name: str, items: Iterable[T]) -> Iterator[T]:
+        self.inclusive[name] = 0.0  # registered now, in pipeline order
+        return self._timed(name, iter(items))
+
+    def _timed(self, name: str, iterator: Iterator[T]) -> Iterator[T]:
+        while True:
+            start = time.perf_counter()
+            try:
+                item = next(iterator)
+            except StopIteration:
+                self.inclusive[name] += time.perf_counter() - start
+                return
+            self.inclusive[name] += time.perf_counter() - start
+            yield item
+
+    def exclusive(self) -> dict[str, float]:
+        out, previous = {}, 0.0
+        for name, seconds in self.inclusive.items():
+            out[name] = round(seconds - previous, 6)
+            previous = seconds
+        return out
+
+
+def ledger_entry(annotation: Annotation, verdict: Verdict) -> dict[str, Any]:
+    request, response = annotation.request, annotation.response
+    return {
+        "sample_id": request.request_id,
+        "episode_id": request.episode_id,
+        "step": request.step,
+        "filter": verdict.filter,
+        "reason": verdict.reason,
+        "score": verdict.score,
+        "detail": verdict.detail,
+        "expert_manoeuvre": request.manoeuvre,
+        "response": response.text,
+        "annotator_error": response.error,
+    }
+
+
+def run_unit(job: UnitJob) -> dict[str, Any]:
+    """Build one unit's part files and marker; returns the marker's content."""
+    started = time.perf_counter()
+    recipe, unit = job.recipe, job.unit
+    paths = UnitPaths.of(job.work_dir, unit.unit_id)
+    drops: list[dict[str, Any]] = []
+    steps = StepExpansion()
+    think = ThinkSelection(recipe.think, recipe.seed)
+    labeling = Labeling(
+        annotator=build_annotator(recipe.annotator.name, recipe.annotator.options),
+        filters=[build_filter(f.name, f.options) for f in recipe.filters],
+        memory_entries=recipe.memory.max_entries,
+        window=recipe.work.annotation_batch,
+        seed=recipe.seed,
+        on_drop=lambda annotation, verdict: drops.append(ledger_entry(annotation, verdict)),
+    )
+    clock = _Stopwatch()
+    stream: Iterable[Any] = clock.wrap("rollout", job.source(recipe, unit))
+    stream = clock.wrap("steps", steps.run(stream))
+    stream = clock.wrap("think_selection", think.run(stream))
+    stream = clock.wrap("labeling", labeling.run(stream))
+    episode_rows: list[tuple[str, int]] = []
+    episodes: list[dict[str, Any]] = []
+    quality = recipe.shards.jpeg_quality
+    with atomic_path(paths.steps) as tmp, pq.ParquetWriter(tmp, STEP_SCHEMA, compression="zstd") as writer:
+        write_seconds = 0.0
+        for item in stream:
+            write_started = time.perf_counter()
+            writer.write_table(step_table(item, quality))
+            episode_rows.append((item.episode.episode_id, len(item.samples)))
+            episodes.append(episode_row(item.episode, quality))
+            write_seconds += time.perf_counter() - write_started
+    with atomic_path(paths.episodes) as tmp:
+        pq.write_table(pa.Table.from_pylist(episodes, schema=EPISODE_SCHEMA), tmp, compression="zstd")
+    write_text_atomic(paths.ledger, "".join(json.dumps(d, sort_keys=True) + "\n" for d in drops))
+    if len(episode_rows) != unit.count:
+        raise RuntimeError(f"unit {unit.unit_id}: the simulator gave {len(episode_rows)} of {unit.count} episodes")
+    marker = {
+        "unit": unit.as_dict(),
+        "recipe_hash": job.recipe_hash,
+        "episodes": episode_rows,
+        "stages": {
+            "episodes": {"total": unit.count, "forwarded": len(episode_rows), "dropped": 0},
+            steps.name: steps.counters.as_dict(),
+            think.name: think.counters.as_dict(),
+            **{block.name: block.counters.as_dict() for block in labeling.blocks()},
+        },
+        "seconds": clock.exclusive()
+        | {"encode_write": round(write_seconds, 6), "unit": round(time.perf_counter() - started, 6)},
+    }
+    write_json_atomic(paths.marker, marker)
+    return marker
+
+
+def read_marker(work_dir: Path, unit_id: str, recipe_hash: str) -> dict[str, Any] | None:
+    """A unit's marker if the unit finished under this recipe and its part files are all present."""
+    paths = UnitPaths.of(work_dir, unit_id)
+    try:
+        marker = json.loads(paths.marker.read_text())
+    except (FileNotFoundError, json.JSONDecodeError):
+        return None
+    parts_present = all(p.exists() for p in (paths.steps, paths.episodes, paths.ledger))
+    return marker if marker.get("recipe_hash") == recipe_hash and parts_present else None

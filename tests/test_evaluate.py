@@ -1,0 +1,119 @@
+"""Closed-loop evaluation with real MuJoCo rendering and the NMPC in the loop."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from sim.evaluate import Action, Evaluator, ExpertPolicy, RandomPolicy, aggregate
+from sim.rollout import RolloutConfig, Scene, make_specs
+
+CFG = RolloutConfig(width=64, height=64)
+
+
+@pytest.fixture(scope="module")
+def scene():
+    built = Scene.build(900_123, rollout=CFG)
+    yield built
+    built.close()
+
+
+def _spec(scene, task, index=0, split=None):
+    return list(make_specs(scene, task, index + 1, seed=0, cfg=CFG, task_split=split))[index]
+
+
+class NeverStops(ExpertPolicy):
+    """The expert's driving without its STOP: reaches the goal, never claims it."""
+
+    def act(self, observations, instruction):
+        action = super().act(observations, instruction)
+        return Action(action.trajectory, stop=False) if not action.stop else Action(np.zeros((CFG.horizon, 3)))
+
+
+class StraightAhead:
+    """Drives forward at full speed whatever it sees: it must hit walls and be blocked."""
+
+    name = "straight"
+
+    def reset(self, context):
+        pass
+
+    def act(self, observations, instruction):
+        return Action(np.array([[0.5 * (k + 1), 0.0, 0.0] for k in range(CFG.horizon)], np.float32))
+
+
+class Garbage:
+    name = "garbage"
+
+    def __init__(self, trajectory):
+        self.trajectory = trajectory
+
+    def reset(self, context):
+        pass
+
+    def act(self, observations, instruction):
+        return Action(self.trajectory)
+
+
+def test_expert_succeeds_with_high_spl(scene):
+    ev = Evaluator(CFG)
+    for task in ("objectnav", "imagenav", "ovon"):
+        result = ev.run_episode(scene, _spec(scene, task), ExpertPolicy(CFG))
+        assert result.called_stop
+        assert result.success == 1.0, result
+        assert result.d_end < 0.1
+        assert 0.8 < result.spl <= 1.0
+        assert result.collisions == 0
+
+
+def test_success_requires_stop(scene):
+    spec = _spec(scene, "objectnav")
+    expert = Evaluator(CFG).run_episode(scene, spec, ExpertPolicy(CFG))
+    budget = RolloutConfig(width=64, height=64, max_steps=expert.steps + 10)
+    result = Evaluator(budget).run_episode(scene, spec, NeverStops(budget))
+    assert not result.called_stop
+    assert result.success == 0.0 and result.spl == 0.0
+    assert result.soft_spl > 0.5  # it did get there
+    assert result.steps == budget.max_steps
+
+
+def test_random_policy_rarely_succeeds(scene):
+    ev = Evaluator(CFG)
+    policy = RandomPolicy(CFG, seed=1)
+    results = [ev.run_episode(scene, spec, policy) for spec in make_specs(scene, "objectnav", 4, seed=0, cfg=CFG)]
+    assert aggregate(results)["SR"] <= 0.25
+
+
+def test_collisions_are_blocked_not_passed_through(scene):
+    ev = Evaluator(RolloutConfig(width=64, height=64, max_steps=40))
+    spec = _spec(scene, "objectnav")
+    result = ev.run_episode(scene, spec, StraightAhead())
+    assert result.collisions > 0
+    assert result.path_length < 40 * 0.8 * CFG.step_dt  # blocked moves do not count as travel
+    assert result.success == 0.0
+
+
+@pytest.mark.parametrize("trajectory", [np.full((8, 3), np.nan), np.zeros((3,)), np.zeros((0, 3))])
+def test_malformed_policy_output_does_not_move_the_robot(scene, trajectory):
+    ev = Evaluator(RolloutConfig(width=64, height=64, max_steps=5))
+    result = ev.run_episode(scene, _spec(scene, "objectnav"), Garbage(trajectory))
+    assert result.path_length == pytest.approx(0.0, abs=0.05)
+    assert result.steps == 5
+
+
+def test_tracking_expert_follows_and_standing_still_loses_the_target(scene):
+    ev = Evaluator(CFG)
+    spec = _spec(scene, "track", split="stt")
+    follow = ev.run_episode(scene, spec, ExpertPolicy(CFG))
+    assert follow.success == 1.0 and not follow.target_collision and not follow.lost
+    assert follow.following_steps >= 0.7 * follow.reference_length
+    still = ev.run_episode(scene, spec, Garbage(np.zeros((CFG.horizon, 3), np.float32)))
+    assert still.success == 0.0
+    assert still.following_steps < follow.following_steps
+    figures = aggregate([follow, still])
+    pooled = (follow.following_steps + still.following_steps) / (
+        max(follow.reference_length, follow.steps) + max(still.reference_length, still.steps))
+    assert math.isclose(figures["TR"], pooled)
+    assert figures["SR"] == 0.5

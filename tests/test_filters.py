@@ -1,0 +1,175 @@
+"""Filters on crafted annotations: each kind of bad output is dropped with the right reason; good output kept."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import pytest
+from synthetic_episodes import make_episode, trajectory
+
+from annotators import build_annotator
+from annotators.parse import parse_response
+from annotators.privileged import PrivilegedOptions
+from annotators.records import STOP, TURN_LEFT, AnnotationResponse, expert_manoeuvre, named_categories
+from filters import Annotation, build_filter, filter_class, filter_names
+from filters.rules import LengthOptions
+from navdata.recipe import ThinkSpec
+from navdata.stages import Labeling, StepExpansion, ThinkSelection
+
+GOOD = ("<think>I am looking for a chair. I can see a red chair ahead. Goal: visible. "
+        "The way ahead is open. Decision: forward.</think><summary>Bedroom with a red chair ahead.</summary>")
+
+
+def _chain():
+    options = {"think_length": LengthOptions(60, 1500), "summary_length": LengthOptions(20, 400)}
+    names = ("format", "think_length", "summary_length", "grounding", "goal_consistency", "expert_agreement")
+    return [build_filter(n, options.get(n) or filter_class(n).Options()) for n in names]
+
+
+def _labelled(episodes, filters=None, annotator=None):
+    drops = []
+    labeling = Labeling(annotator or build_annotator("privileged", PrivilegedOptions()), filters or _chain(),
+                        memory_entries=4, window=2, seed=5, on_drop=lambda a, v: drops.append((a, v)))
+    items = list(labeling.run(ThinkSelection(ThinkSpec(), 5).run(StepExpansion().run(episodes))))
+    return items, labeling, drops
+
+
+@pytest.fixture
+def chair_in_view() -> Annotation:
+    """A request at step 12 of the synthetic episode (red chair ahead, goal visible, expert goes forward)."""
+    items, labeling, _ = _labelled([make_episode()])
+    episode = items[0]
+    request = labeling._request(episode, 12, ("sofa",))
+    return Annotation(request, AnnotationResponse(request.request_id, GOOD), parse_response(GOOD))
+
+
+def _judge(annotation: Annotation, text: str, error: str | None = None):
+    crafted = Annotation(annotation.request, AnnotationResponse(annotation.request.request_id, text, error),
+                         parse_response(text if error is None else ""))
+    for judge in _chain():
+        verdict = judge.judge(crafted)
+        if not verdict.keep:
+            return verdict
+    return None
+
+
+def test_good_annotation_passes_every_filter(chair_in_view: Annotation) -> None:
+    assert _judge(chair_in_view, GOOD) is None
+
+
+@pytest.mark.parametrize(
+    ("text", "reason"),
+    [
+        ("I am looking for a chair. Decision: forward.", "missing_think"),
+        ("<think>I see a red chair ahead. Goal: visible. Decision: forward.</think>", "missing_summary"),
+        ("<think>a <think>nested</think> one</think><summary>x</summary>", "unbalanced_tags"),
+        ("<think>Goal: visible. Decision: forward.<summary>Bedroom.</summary>", "unbalanced_tags"),
+        ("<think>  </think><summary>Bedroom with a chair.</summary>", "empty_think"),
+        ("<think>Short. Goal: visible. Decision: forward.</think><summary>Bedroom, red chair.</summary>",
+         "think_too_short"),
+        (GOOD.replace("Bedroom with a red chair ahead.", "Room."), "summary_too_short"),
+        (GOOD.replace("I can see a red chair ahead.", "I can see a red chair next to a toilet."),
+         "hallucinated_object"),
+        (GOOD.replace("summary>Bedroom", "summary>Bedroom with a television"), "hallucinated_object"),
+        (GOOD.replace("Goal: visible.", "Goal: not visible."), "goal_contradiction"),
+        (GOOD.replace("Goal: visible. ", ""), "goal_status_missing"),
+        (GOOD.replace("Decision: forward.", "Decision: turn left."), "wrong_manoeuvre"),
+        (GOOD.replace("Decision: forward.", "I will go on."), "decision_missing"),
+    ],
+)
+def test_bad_annotations_drop_with_the_right_reason(chair_in_view: Annotation, text: str, reason: str) -> None:
+    verdict = _judge(chair_in_view, text)
+    assert verdict is not None and verdict.reason == reason
+    assert reason in filter_class(verdict.filter).reasons
+
+
+def test_remembered_objects_are_grounded(chair_in_view: Annotation) -> None:
+    text = GOOD.replace("ahead.", "ahead. Earlier I passed a couch.")  # a sofa was seen before
+    assert _judge(chair_in_view, text) is None
+
+
+def test_a_failed_annotator_call_is_never_content(chair_in_view: Annotation) -> None:
+    verdict = _judge(chair_in_view, GOOD, error="HTTP 503")
+    assert verdict.reason == "annotator_error"
+
+
+def test_scores_are_reported_for_offline_retuning(chair_in_view: Annotation) -> None:
+    text = GOOD.replace("I can see a red chair ahead.", "I see a bed, a toilet and a lamp.")
+    verdict = build_filter("grounding", filter_class("grounding").Options()).judge(
+        Annotation(chair_in_view.request, chair_in_view.response, parse_response(text)))
+    assert (verdict.score, verdict.detail) == (3.0, "bed,lamp,toilet")
+    relaxed = build_filter("grounding", filter_class("grounding").Options(max_ungrounded=3))
+    assert relaxed.judge(Annotation(chair_in_view.request, chair_in_view.response, parse_response(text))).keep
+
+
+def test_expert_manoeuvre_from_the_trajectory() -> None:
+    assert expert_manoeuvre(trajectory(0.0), stop=False) == "forward"
+    assert expert_manoeuvre(trajectory(60.0), stop=False) == TURN_LEFT
+    assert expert_manoeuvre(trajectory(-60.0), stop=False) == "turn right"
+    assert expert_manoeuvre(trajectory(0.0), stop=True) == STOP
+    assert expert_manoeuvre(trajectory(0.0)[:0], stop=False) == STOP
+
+
+def test_privileged_annotations_pass_and_memory_accumulates() -> None:
+    items, labeling, drops = _labelled([make_episode(f"scene_000-objectnav-{i:04d}", steps=30) for i in range(3)])
+    assert not drops
+    samples = items[0].samples
+    thinking = [s for s in samples if s.think]
+    assert len(thinking) == round(0.16 * 30)
+    assert all(s.target_text.startswith("<think_on><think>") and s.annotator.startswith("privileged@")
+               for s in thinking)
+    assert all(s.target_text == "<think_off>" for s in samples if not s.think)
+    first, second = thinking[0], thinking[1]
+    assert first.memory == "" and f"[step {first.step.index}] {first.summary}" in second.memory
+    assert all(f"[step {first.step.index}]" in s.memory for s in samples[first.step.index + 1 :])
+    for block in labeling.blocks():
+        counters = block.counters
+        assert counters.total == counters.forwarded + counters.dropped
+
+
+def test_phrasing_varies_with_the_seed_but_is_deterministic() -> None:
+    texts = {s.cot for items in (_labelled([make_episode(f"e{i}")])[0] for i in range(6)) for s in items[0].samples
+             if s.think and s.step.index == 0}
+    assert len(texts) > 1
+    again = _labelled([make_episode("e0")])[0][0].samples[0].cot
+    assert again == _labelled([make_episode("e0")])[0][0].samples[0].cot
+
+
+class _WrongTurns:
+    """An annotator that always says 'turn left' (for a stage-level test)."""
+
+    def __init__(self) -> None:
+        self.inner = build_annotator("privileged", PrivilegedOptions())
+        self.identity = self.inner.identity
+
+    def annotate(self, requests):
+        return [dataclasses.replace(r, text=r.text.replace(f"Decision: {q.manoeuvre}", "Decision: turn left"))
+                for q, r in zip(requests, self.inner.annotate(requests), strict=True)]
+
+
+def test_dropped_steps_stay_in_the_episode_marked_and_not_supervised() -> None:
+    items, labeling, drops = _labelled([make_episode(steps=30)], annotator=_WrongTurns())
+    samples = items[0].samples
+    assert len(samples) == 30
+    dropped = [s for s in samples if s.cot_dropped_reason]
+    assert dropped and all(s.cot_dropped_reason == "wrong_manoeuvre" for s in dropped)
+    assert all(not s.think and s.target_text == "<think_off>" and s.cot == "" for s in dropped)
+    assert len(drops) == len(dropped)
+    agreement = next(b for b in labeling.blocks() if b.name == "filter:expert_agreement")
+    assert agreement.counters.dropped_by_reason["wrong_manoeuvre"] == len(dropped)
+    kept = [s for s in samples if s.think]
+    assert all(s.manoeuvre == TURN_LEFT for s in kept)
+
+
+def test_vocabulary_covers_the_simulator_catalog() -> None:
+    from sim.catalog import CATEGORIES, CATEGORY_NAMES
+
+    for category in CATEGORIES:
+        assert named_categories(category.replace("_", " ")) == {category}
+        assert named_categories(CATEGORY_NAMES[category]) == {category}
+
+
+def test_every_registered_filter_declares_its_reasons() -> None:
+    assert {"format", "grounding", "goal_consistency", "expert_agreement"} <= set(filter_names())
+    for name in filter_names():
+        assert filter_class(name).reasons
