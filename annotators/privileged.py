@@ -31,7 +31,7 @@ _ROOM_LINES = ("I am in the {room}.", "This looks like the {room}.", "Right now 
 _SEE_LINES = ("I can see {things}.", "In view there is {things}.", "The frame shows {things}.")
 _EMPTY_VIEW = ("Nothing notable is in view.", "I see only walls and floor here.")
 _MEMORY_LINES = ("Earlier I passed {things}.", "I remember seeing {things} before.")
-_GOAL_SEEN = ("The goal is in view about {d:.1f} m away.", "I can see the goal roughly {d:.1f} m from me.")
+_GOAL_SEEN = ("The {what} is in view about {d:.1f} m away.", "I can see the {what} roughly {d:.1f} m from me.")
 _GOAL_UNSEEN = ("The goal is not in sight yet.", "I have not spotted the goal in this view.")
 _TARGET_LOST = ("The target is out of view, so I head to where it was going.",)
 _DOORWAY = ("I am passing through a doorway.", "I am standing in a doorway between rooms.")
@@ -53,10 +53,32 @@ def _bearing_words(instance: VisibleInstance) -> str:
     return "ahead"
 
 
-def _describe(instance: VisibleInstance) -> str:
-    return f"a {instance.color} {category_phrase(instance.category)} {_bearing_words(instance)}".replace(
-        "  ", " "
-    )
+def _room_name(room_id: str) -> str:
+    """ "bedroom_1" -> "bedroom"."""
+    return room_id.rsplit("_", 1)[0].replace("_", " ")
+
+
+def _describe(instance: VisibleInstance, here: str) -> str:
+    """"a red chair on the left", or "... in the bedroom" when it stands in another room than the robot."""
+    where = f" in the {_room_name(instance.room_id)}" if instance.room_id and instance.room_id != here else ""
+    if instance.category == "person":
+        who = f"a person in {instance.color}" if instance.color else "a person"
+        return f"{who} {_bearing_words(instance)}{where}"
+    colour = f"{instance.color} " if instance.color else ""
+    return f"{_article(colour + category_phrase(instance.category))} {_bearing_words(instance)}{where}"
+
+
+def _article(noun_phrase: str) -> str:
+    return ("an " if noun_phrase[:1].lower() in "aeiou" else "a ") + noun_phrase
+
+
+def _goal_phrase(description: str) -> str:
+    """Category goals arrive as bare names ("TV", "couch"); give them an article."""
+    return description if description.lower().startswith(("the ", "a ", "an ")) else _article(description)
+
+
+def _plural(n: int, noun: str) -> str:
+    return f"{n} {noun}" if n == 1 else f"{n} {noun}s"
 
 
 def _join(items: Sequence[str]) -> str:
@@ -72,7 +94,7 @@ class PrivilegedOptions:
 @register_annotator("privileged")
 class PrivilegedAnnotator:
     Options = PrivilegedOptions
-    VERSION = "1.0.0"
+    VERSION = "1.1.0"
 
     def __init__(self, options: PrivilegedOptions) -> None:
         self.options = options
@@ -93,19 +115,24 @@ class PrivilegedAnnotator:
         in_view = {v.category for v in facts.visible}
         remembered = [c for c in dict.fromkeys(request.seen_before) if c not in in_view][:2]
         room = facts.room_type.replace("_", " ")
-        goal = request.goal_description
+        goal = _goal_phrase(request.goal_description)
+        if request.task == "imagenav":
+            goal = f"{goal}, which shows {_article(category_phrase(request.goal_category))}"
         tracking = request.task == "track"
+        here = facts.room_id
+        goal_ids = set(request.goal_instance_ids)
+        goal_in_view = [v for v in facts.visible if v.instance_id in goal_ids]
 
         thoughts = [
             rng.choice(_GOAL_INTROS["track" if tracking else "search"]).format(goal=goal),
             rng.choice(_ROOM_LINES).format(room=room),
         ]
         if visible:
-            thoughts.append(rng.choice(_SEE_LINES).format(things=_join([_describe(v) for v in visible])))
+            thoughts.append(rng.choice(_SEE_LINES).format(things=_join([_describe(v, here) for v in visible])))
         else:
             thoughts.append(rng.choice(_EMPTY_VIEW))
         if remembered:
-            things = _join([f"a {category_phrase(c)}" for c in remembered])
+            things = _join([_article(category_phrase(c)) for c in remembered])
             thoughts.append(rng.choice(_MEMORY_LINES).format(things=things))
         if facts.in_doorway:
             thoughts.append(rng.choice(_DOORWAY))
@@ -114,16 +141,18 @@ class PrivilegedAnnotator:
         if tracking and facts.distractor_distance < self.options.distractor_warning_m:
             thoughts.append(rng.choice(_DISTRACTOR).format(d=facts.distractor_distance))
         if facts.goal_visible:
-            thoughts.append(rng.choice(_GOAL_SEEN).format(d=facts.goal_distance) + " Goal: visible.")
+            # the distance to the object itself when it is in view, not to the nearest view point
+            distance = min((v.distance for v in goal_in_view), default=facts.goal_distance)
+            what = "target" if tracking else "goal"
+            thoughts.append(rng.choice(_GOAL_SEEN).format(what=what, d=distance) + " Goal: visible.")
         else:
             lines = _TARGET_LOST if tracking else _GOAL_UNSEEN
             thoughts.append(rng.choice(lines) + " Goal: not visible.")
         thoughts.append(rng.choice(_REASONS[request.manoeuvre]))
         thoughts.append(f"Decision: {request.manoeuvre}.")
 
-        seen = _join([_describe(v) for v in visible]) if visible else "no notable objects"
+        seen = _join([_describe(v, here) for v in visible]) if visible else "no notable objects"
         goal_state = "the goal is in view" if facts.goal_visible else "the goal is not in view"
-        summary = (
-            f"{room.capitalize()} with {seen}; {goal_state}; {len(facts.rooms_visited)} rooms visited so far."
-        )
+        visited = _plural(len(facts.rooms_visited), "room")
+        summary = f"In the {room}: {seen}; {goal_state}; {visited} visited so far."
         return f"<think>{' '.join(thoughts)}</think><summary>{summary}</summary>"

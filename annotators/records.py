@@ -106,6 +106,7 @@ class AnnotationRequest:
     facts: StepFacts
     seen_before: tuple[str, ...]  # categories visible at earlier steps of the episode
     seed: int  # for annotators that vary their phrasing
+    goal_instance_ids: tuple[str, ...] = ()  # the instances that count as the goal (privileged context)
 
 
 @dataclass(frozen=True)

@@ -105,7 +105,7 @@ def run_render_scene(args: argparse.Namespace) -> int:
     from sim.topdown import render_scene_sheet
 
     summary = render_scene_sheet(args.seed, args.out, task=args.task, frames=args.frames,
-                                 resolution=args.resolution)
+                                 resolution=args.resolution, scene=_scene_config(args))
     print(_table([(k, str(v)) for k, v in summary.items()]))
     return 0
 

@@ -241,6 +241,7 @@ class Labeling:
             facts=step.facts,
             seen_before=seen_before,
             seed=request_seed(self.seed, sample.sample_id),
+            goal_instance_ids=episode.goal.instance_ids,
         )
 
     def _label(self, window: list[EpisodeSamples]) -> None:
