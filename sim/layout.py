@@ -6,6 +6,8 @@ axis-aligned (yaw in multiples of 90 degrees), which makes "never intersects a w
 
 from __future__ import annotations
 
+import itertools
+import math
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -24,7 +26,10 @@ from sim.catalog import (
 WALL_THICKNESS = 0.1
 WALL_HEIGHT = 2.6
 GRID_RESOLUTION = 0.05
-PASSAGE_RADIUS = 0.3  # furniture must leave every room reachable for a body this wide
+PASSAGE_RADIUS = 0.3  # furniture must leave every doorway reachable for a body this wide
+# Robot radii (sim.mjcf.CAMERA_PRESETS; a test checks they agree) for which furniture may not wall off any pocket
+# of floor: at each of these and at PASSAGE_RADIUS the space a disc fits in stays one connected region.
+ROBOT_RADII = (0.18, 0.25)
 
 
 @dataclass(frozen=True)
@@ -38,6 +43,9 @@ class SceneConfig:
     furniture_density: float = 1.0  # scales each category's chance of appearing
 
     def __post_init__(self) -> None:
+        for name in ("room_min_size", "room_max_size", "furniture_density"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be a finite number, got {getattr(self, name)}")
         if self.min_rooms < 1:
             raise ValueError(f"min_rooms must be >= 1, got {self.min_rooms}")
         if self.max_rooms < self.min_rooms:
@@ -230,8 +238,10 @@ def _doors(rng: np.random.Generator, rooms: list[Rect], ids: list[str]) -> list[
         raise ValueError("rooms are not all connected")
     doors = []
     for i, j, (axis, fixed, lo, hi) in sorted(chosen, key=lambda e: (e[0], e[1])):
-        width = _snap(rng.uniform(0.9, 1.1))
-        c = _snap(rng.uniform(lo + 0.25 + width / 2, hi - 0.25 - width / 2))
+        # a shared wall may be only 1.5 m long: keep 0.25 m of wall either side of the opening
+        width = min(_snap(rng.uniform(0.9, 1.1)), math.floor((hi - lo - 0.5) * 10 + 1e-6) / 10)
+        a, b = lo + 0.25 + width / 2, hi - 0.25 - width / 2
+        c = _snap(rng.uniform(a, max(a, b)))  # max(): a == b up to rounding on the shortest shared walls
         center = (c, fixed) if axis == "x" else (fixed, c)
         doors.append(Door((ids[i], ids[j]), axis, center, width))
     return doors
@@ -271,8 +281,9 @@ def _room_types(rng: np.random.Generator, rooms: list[Rect]) -> list[str]:
     if n >= 3:
         types[by_area[0]] = "bathroom"
     others = ["kitchen", "bedroom", "office", "bedroom", "office", "kitchen", "bedroom", "bathroom"]
-    rng.shuffle(others[1:])
-    queue = iter(others)
+    rest = others[1:]
+    rng.shuffle(rest)  # every apartment of 3+ rooms gets a kitchen; the other rooms are drawn in a seeded order
+    queue = itertools.cycle([others[0], *rest])  # cycles for apartments of more than ten rooms
     for k in range(n):
         if types[k]:
             continue
@@ -296,15 +307,18 @@ def rasterize(rects: list[Rect], bounds: Rect, resolution: float = GRID_RESOLUTI
     return grid
 
 
-def _passable(obstacles: np.ndarray, radius: float, resolution: float = GRID_RESOLUTION) -> np.ndarray:
-    return ndimage.distance_transform_edt(~obstacles) * resolution > radius
-
-
 def _connected(obstacles: np.ndarray, probes: list[tuple[int, int]]) -> bool:
-    """True when every probe cell lies in one component of the passable space."""
-    labels, _ = ndimage.label(_passable(obstacles, PASSAGE_RADIUS))
-    ids = {int(labels[r, c]) for r, c in probes}
-    return len(ids) == 1 and 0 not in ids
+    """True when every probe cell lies in one component of the space a PASSAGE_RADIUS disc fits in, and that
+    space, as well as the space each of ROBOT_RADII fits in, is one 4-connected region (no cut-off pockets).
+
+    The clearance test is the one `sim.planning.NavGrid` makes, so a grid built with one of these radii has
+    every free cell reachable."""
+    clearance = ndimage.distance_transform_edt(~obstacles) * GRID_RESOLUTION
+    for radius in (PASSAGE_RADIUS, *ROBOT_RADII):
+        _, n = ndimage.label(clearance > radius)
+        if n != 1:
+            return False
+    return all(clearance[r, c] > PASSAGE_RADIUS for r, c in probes)
 
 
 def _footprint(x: float, y: float, yaw: float, hx: float, hy: float) -> Rect:

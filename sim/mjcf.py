@@ -99,6 +99,7 @@ def build_mjcf(layout: Layout, camera: CameraPreset, width: int, height: int) ->
     cx, cy = b.center
     return f"""<mujoco model="apartment_{layout.seed}">
   <compiler angle="radian"/>
+  <statistic extent="1" center="0 0 0"/>  <!-- znear/zfar below are relative to the extent: metres with 1 -->
   <visual>
     <global offwidth="{max(width, 640)}" offheight="{max(height, 480)}"/>
     <quality offsamples="0" shadowsize="0" numslices="12" numstacks="6" numquads="1"/>

@@ -61,6 +61,12 @@ class NavGrid:
     def is_free(self, x: float, y: float) -> bool:
         return bool(self.free[self.cell(x, y)])
 
+    def free_at(self, xy: np.ndarray) -> np.ndarray:
+        """`is_free` for many world points ((N, 2)) at once."""
+        c = np.clip((xy[:, 0] - self.bounds.x0) / self.res, 0, self.shape[1] - 1).astype(np.int64)
+        r = np.clip((xy[:, 1] - self.bounds.y0) / self.res, 0, self.shape[0] - 1).astype(np.int64)
+        return self.free[r, c]
+
     def collides(self, x: float, y: float, radius: float | None = None) -> bool:
         """True when a disc of `radius` (default: the robot's) at (x, y) touches an obstacle."""
         r, c = self.cell(x, y)
@@ -164,8 +170,11 @@ class NavGrid:
         return cells[self.line_of_sight(blockers, xy, (inst.x, inst.y))]
 
     def largest_component(self) -> np.ndarray:
-        """The biggest connected region of free cells: where starts and goals may lie."""
-        labels, n = ndimage.label(self.free, structure=np.ones((3, 3)))
+        """The biggest connected region of free cells: where starts and goals may lie.
+
+        4-connected, as the graph is: a diagonal edge needs both orthogonal neighbours free, so two cells that
+        touch only at a corner are not linked and the geodesic distance between them is infinite."""
+        labels, n = ndimage.label(self.free)
         if n == 0:
             return np.zeros_like(self.free)
         sizes = np.bincount(labels.ravel())[1:]
@@ -181,7 +190,7 @@ def smooth_path(grid: NavGrid, points: np.ndarray, window: int = 9) -> np.ndarra
     padded = np.concatenate([np.repeat(points[:1], pad, 0), points, np.repeat(points[-1:], pad, 0)])
     kernel = np.ones(window) / window
     smooth = np.stack([np.convolve(padded[:, k], kernel, mode="valid") for k in range(2)], axis=1)
-    ok = np.array([grid.is_free(x, y) for x, y in smooth])
+    ok = grid.free_at(smooth)
     smooth[~ok] = points[~ok]
     smooth[0], smooth[-1] = points[0], points[-1]
     return smooth

@@ -19,6 +19,7 @@ from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepF
 from sim.tasks import FOLLOW_GAP, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
 from sim.world import World
 
+MIN_FOLLOW_DISTANCE = 1.2  # metres; the tracking benchmark counts < 0.5 m as a collision, < 1 m as no success
 DOORWAY_DEPTH = 0.4  # how far either side of a doorway still counts as "in the doorway"
 
 
@@ -50,8 +51,13 @@ class RolloutConfig:
             raise ValueError(f"turn_step_deg: must be within 1..180, got {self.turn_step_deg}")
         if not 1 <= self.horizon <= 64:
             raise ValueError(f"horizon: must be within 1..64, got {self.horizon}")
-        if self.step_dt <= 0 or self.max_steps < 2 or self.max_track_steps < 2 or self.track_speed <= 0:
-            raise ValueError("step_dt, max_steps, max_track_steps and track_speed must be positive")
+        for name in ("step_dt", "track_speed"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name}: must be a positive number, got {value}")
+        for name in ("max_steps", "max_track_steps"):
+            if getattr(self, name) < 2:
+                raise ValueError(f"{name}: must be >= 2, got {getattr(self, name)}")
 
     @property
     def turn_step(self) -> float:
@@ -145,7 +151,10 @@ def plan_goal_poses(scene: Scene, start: Pose, instance_ids: tuple[str, ...], cf
         _turn_towards(poses, x, y, heading, cfg.turn_step)
         x, y = float(px), float(py)
         poses.append(Pose(x, y, heading))
-    goal = min((scene.layout.instance(i) for i in instance_ids), key=lambda inst: math.hypot(inst.x - x, inst.y - y))
+    end_cell = np.array(scene.grid.cell(x, y))
+    reached = [i for i in instance_ids if i in scene.views and (scene.views[i] == end_cell).all(axis=1).any()]
+    goal = min((scene.layout.instance(i) for i in reached or instance_ids),
+               key=lambda inst: math.hypot(inst.x - x, inst.y - y))
     face = math.atan2(goal.y - y, goal.x - x)
     _turn_towards(poses, x, y, face, cfg.turn_step)
     if abs(wrap(face - poses[-1].yaw)) > 1e-6:
@@ -160,12 +169,25 @@ def track_expert_poses(spec: EpisodeSpec, cfg: RolloutConfig) -> list[Pose]:
     s_route = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
     target = spec.people[0].path
     max_turn = 2 * cfg.turn_step
+
+    def at(arc: float) -> tuple[float, float]:
+        return float(np.interp(arc, s_route, route[:, 0])), float(np.interp(arc, s_route, route[:, 1]))
+
     poses = [spec.start]
     s = 0.0
     for k in range(1, len(target)):
         s_target = spec.follow_offset + target[k, 3]
-        s += float(np.clip(s_target - FOLLOW_GAP - s, 0.0, cfg.track_speed * cfg.step_dt))
-        x, y = float(np.interp(s, s_route, route[:, 0])), float(np.interp(s, s_route, route[:, 1]))
+        advance = float(np.clip(s_target - FOLLOW_GAP - s, 0.0, cfg.track_speed * cfg.step_dt))
+        # on a tight corner 2 m of route can be a short straight line: never close in below MIN_FOLLOW_DISTANCE
+        while advance > 0.01:
+            x, y = at(s + advance)
+            if math.hypot(target[k, 0] - x, target[k, 1] - y) >= MIN_FOLLOW_DISTANCE:
+                break
+            advance /= 2
+        else:
+            advance = 0.0
+        s += advance
+        x, y = at(s)
         face = math.atan2(target[k, 1] - y, target[k, 0] - x)
         yaw = poses[-1].yaw + float(np.clip(wrap(face - poses[-1].yaw), -max_turn, max_turn))
         poses.append(Pose(x, y, wrap(yaw)))

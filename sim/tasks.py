@@ -147,13 +147,15 @@ def _walk_path(rng: np.random.Generator, grid: NavGrid, reachable: np.ndarray, s
     cells = np.argwhere(reachable)
     route = np.asarray(start, dtype=float)[None, :]
     for _ in range(legs):
+        here, from_here = route[-1], None
         for _attempt in range(20):
             r, c = cells[int(rng.integers(len(cells)))]
-            here = route[-1]
             goal = grid.point(int(r), int(c))
             if math.hypot(goal[0] - here[0], goal[1] - here[1]) < 3.0:
                 continue
-            leg = grid.path(grid.field(np.array([[r, c]]), expert=True), *here)
+            if from_here is None:  # one field per leg serves every candidate goal (the graph is undirected)
+                from_here = grid.field(np.array([grid.cell(float(here[0]), float(here[1]))]), expert=True)
+            leg = grid.path(from_here, *goal)[::-1]
             if len(leg) < 2:
                 continue
             leg = smooth_path(grid, leg)

@@ -1,0 +1,168 @@
+"""Simulator throughput: raw render rates against the expert-rollout rate, measured in one run, one process.
+
+1. Raw render fps, RGB only and RGB + segmentation, at --resolution on one built apartment, the camera moving along
+   expert poses (the poses the rollouts visit, so the frames have the same content as a dataset's).
+2. Expert-rollout steps/s: `sim.rollout.rollout_episodes` for --episodes episodes of every task, timed end to end
+   (scene build, episode specs, planning, rendering RGB + segmentation, facts: nothing is excluded).
+
+Prints a table, then as its last line a JSON object: rgb_fps, rgb_seg_fps, rollout_steps_per_s and
+rollout_vs_rgb_seg (target >= 0.6: everything a rollout does beyond rendering costs under 40 %), plus machine info.
+
+    python bench/sim_throughput.py [--frames 400] [--episodes 6] [--resolution 224] [--seed 0]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import os
+import platform
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import sim  # noqa: E402, F401  (first: picks the headless GL backend before MuJoCo loads)
+from sim.records import TASKS, Pose  # noqa: E402
+from sim.rollout import RolloutConfig, Scene, make_specs, plan_goal_poses, rollout_episodes  # noqa: E402
+
+TARGET_RATIO = 0.6
+
+
+def _positive(text: str) -> int:
+    value = int(text)
+    if value < 1:
+        raise argparse.ArgumentTypeError(f"must be >= 1, got {value}")
+    return value
+
+
+def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog=__doc__.split("\n\n", 1)[1],
+                                formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--frames", type=_positive, default=400, help="frames per raw render measurement (default 400)")
+    p.add_argument("--episodes", type=_positive, default=6,
+                   help="expert episodes per task, one rollout_episodes call each (default 6: a build work unit)")
+    p.add_argument("--resolution", type=int, default=224, help="square frame size in pixels (default 224)")
+    p.add_argument("--seed", type=int, default=0, help="apartment seed; episodes use it too (default 0)")
+    p.add_argument("--camera", default="habitat", help="camera preset (default habitat)")
+    args = p.parse_args(argv)
+    if args.seed < 0:
+        p.error(f"--seed must be >= 0, got {args.seed}")
+    try:
+        args.rollout = RolloutConfig(camera=args.camera, width=args.resolution, height=args.resolution)
+    except ValueError as exc:
+        p.error(str(exc))
+    return args
+
+
+def camera_poses(scene: Scene, cfg: RolloutConfig, seed: int, want: int) -> list[Pose]:
+    """Expert poses of a few goal episodes in this apartment: realistic views, in driving order."""
+    poses: list[Pose] = []
+    for task in ("objectnav", "imagenav"):
+        for spec in make_specs(scene, task, 3, seed, cfg):
+            poses += plan_goal_poses(scene, spec.start, spec.goal.instance_ids, cfg)
+            if len(poses) >= want:
+                return poses
+    return poses
+
+
+def render_fps(scene: Scene, poses: list[Pose], frames: int, segmentation: bool) -> tuple[float, float, float]:
+    """(frames/s, wall seconds, CPU seconds) of `frames` renders cycling through `poses`, after a warm-up."""
+    world = scene.world
+    for pose in poses[:10]:  # the GL context and first uploads are made here, outside the timing
+        world.render(pose, segmentation=segmentation)
+    start, cpu = time.perf_counter(), time.process_time()
+    for k in range(frames):
+        world.render(poses[k % len(poses)], depth=False, segmentation=segmentation)
+    seconds = time.perf_counter() - start
+    return frames / seconds, seconds, time.process_time() - cpu
+
+
+def rollout_rate(seed: int, episodes: int, cfg: RolloutConfig) -> tuple[float, int, int, float, float, dict]:
+    """Steps/s over every task's expert episodes, timed from the first scene build to the last step."""
+    steps = count = 0
+    per_task: dict[str, dict] = {}
+    start, cpu = time.perf_counter(), time.process_time()
+    for task in TASKS:
+        t0 = time.perf_counter()
+        n = 0
+        for ep in rollout_episodes(seed, task, episodes, seed=seed, rollout=cfg):
+            n += len(ep.steps)
+            count += 1
+        per_task[task] = {"steps": n, "seconds": round(time.perf_counter() - t0, 3)}
+        steps += n
+    seconds = time.perf_counter() - start
+    return steps / seconds, steps, count, seconds, time.process_time() - cpu, per_task
+
+
+def machine_info() -> dict:
+    import mujoco
+
+    cpu = platform.processor() or ""
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                cpu = line.split(":", 1)[1].strip()
+                break
+    except OSError:
+        pass
+    return {
+        "cpu": cpu, "cpu_count": os.cpu_count(), "python": platform.python_version(), "mujoco": mujoco.__version__,
+        "platform": platform.platform(), "mujoco_gl": os.environ.get("MUJOCO_GL"),
+        "lp_num_threads": os.environ.get("LP_NUM_THREADS"),
+    }
+
+
+def main(argv: list[str] | None = None) -> dict:
+    args = parse_args(argv)
+    cfg = args.rollout
+    scene = Scene.build(args.seed, rollout=cfg)
+    try:
+        poses = camera_poses(scene, cfg, args.seed, want=200)
+        rgb_fps, rgb_s, rgb_cpu = render_fps(scene, poses, args.frames, segmentation=False)
+        seg_fps, seg_s, seg_cpu = render_fps(scene, poses, args.frames, segmentation=True)
+    finally:
+        scene.close()
+    roll_sps, steps, episodes, roll_s, roll_cpu, per_task = rollout_rate(args.seed, args.episodes, cfg)
+    ratio = roll_sps / seg_fps
+    # rates per CPU second: what one core does, less sensitive than wall time to other load on a shared machine
+    cpu_rates = {"rgb_fps": args.frames / rgb_cpu, "rgb_seg_fps": args.frames / seg_cpu,
+                 "rollout_steps_per_s": steps / roll_cpu}
+    cpu_rates["rollout_vs_rgb_seg"] = cpu_rates["rollout_steps_per_s"] / cpu_rates["rgb_seg_fps"]
+    res = f"{cfg.width}x{cfg.height}"
+    rows = [
+        ("raw render, RGB", f"{args.frames} frames", rgb_s, rgb_fps, cpu_rates["rgb_fps"], "frames/s"),
+        ("raw render, RGB + segmentation", f"{args.frames} frames", seg_s, seg_fps, cpu_rates["rgb_seg_fps"],
+         "frames/s"),
+        (f"expert rollout, {episodes} episodes", f"{steps} steps", roll_s, roll_sps,
+         cpu_rates["rollout_steps_per_s"], "steps/s"),
+    ]
+    print(f"sim throughput: apartment {args.seed} ({len(scene.layout.rooms)} rooms, "
+          f"{len(scene.layout.instances)} objects), camera {cfg.camera}, {res}, "
+          f"{len(poses)} expert camera poses")
+    print(f"{'measurement':<36}{'work':>14}{'seconds':>10}{'rate':>10}{'per CPU s':>11}  unit")
+    for name, work, secs, rate, cpu_rate, unit in rows:
+        print(f"{name:<36}{work:>14}{secs:>10.2f}{rate:>10.1f}{cpu_rate:>11.1f}  {unit}")
+    for task, t in per_task.items():
+        rate = t["steps"] / t["seconds"] if t["seconds"] else math.nan
+        print(f"  {task:<34}{t['steps']:>8} steps{t['seconds']:>10.2f}{rate:>10.1f}  steps/s")
+    verdict = "meets" if ratio >= TARGET_RATIO else "MISSES"
+    print(f"rollout / raw RGB+seg = {ratio:.2f} ({verdict} the {TARGET_RATIO} target; "
+          f"{cpu_rates['rollout_vs_rgb_seg']:.2f} per CPU second)")
+    result = {
+        "resolution": res, "camera": cfg.camera, "seed": args.seed, "frames": args.frames,
+        "rgb_fps": round(rgb_fps, 1), "rgb_seg_fps": round(seg_fps, 1),
+        "rollout_steps_per_s": round(roll_sps, 1), "rollout_vs_rgb_seg": round(ratio, 3),
+        "target_ratio": TARGET_RATIO, "rollout_steps": steps, "rollout_episodes": episodes,
+        "rollout_seconds": round(roll_s, 3), "rollout_per_task": per_task,
+        "per_cpu_second": {k: round(v, 3 if k == "rollout_vs_rgb_seg" else 1) for k, v in cpu_rates.items()},
+        "machine": machine_info(),
+    }
+    print(json.dumps(result))
+    return result
+
+
+if __name__ == "__main__":
+    main()
