@@ -1,5 +1,23 @@
 """Annotators: turn an annotation request (composite prompt + context) into reasoning and summary text."""
 
-from annotators.base import Annotator, annotator_class, annotator_names, build_annotator, register_annotator
+from annotators.base import (
+    Annotator,
+    AnnotatorUnavailable,
+    ErrorBudget,
+    ErrorBudgetExceeded,
+    annotator_class,
+    annotator_names,
+    build_annotator,
+    register_annotator,
+)
 
-__all__ = ["Annotator", "annotator_class", "annotator_names", "build_annotator", "register_annotator"]
+__all__ = [
+    "Annotator",
+    "AnnotatorUnavailable",
+    "ErrorBudget",
+    "ErrorBudgetExceeded",
+    "annotator_class",
+    "annotator_names",
+    "build_annotator",
+    "register_annotator",
+]

@@ -9,9 +9,9 @@ from __future__ import annotations
 import random
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
 
 from annotators.base import register_annotator
-from annotators.prompt import PROMPT_TEMPLATE_HASH
 from annotators.records import (
     FORWARD,
     STOP,
@@ -19,6 +19,7 @@ from annotators.records import (
     AnnotationRequest,
     AnnotationResponse,
     AnnotatorIdentity,
+    bearing_words,
     category_phrase,
 )
 from sim.records import VisibleInstance
@@ -45,14 +46,6 @@ _REASONS = {
 }
 
 
-def _bearing_words(instance: VisibleInstance) -> str:
-    if instance.bearing_deg > 20:
-        return "on the left"
-    if instance.bearing_deg < -20:
-        return "on the right"
-    return "ahead"
-
-
 def _room_name(room_id: str) -> str:
     """ "bedroom_1" -> "bedroom"."""
     return room_id.rsplit("_", 1)[0].replace("_", " ")
@@ -63,9 +56,9 @@ def _describe(instance: VisibleInstance, here: str) -> str:
     where = f" in the {_room_name(instance.room_id)}" if instance.room_id and instance.room_id != here else ""
     if instance.category == "person":
         who = f"a person in {instance.color}" if instance.color else "a person"
-        return f"{who} {_bearing_words(instance)}{where}"
+        return f"{who} {bearing_words(instance)}{where}"
     colour = f"{instance.color} " if instance.color else ""
-    return f"{_article(colour + category_phrase(instance.category))} {_bearing_words(instance)}{where}"
+    return f"{_article(colour + category_phrase(instance.category))} {bearing_words(instance)}{where}"
 
 
 def _article(noun_phrase: str) -> str:
@@ -96,12 +89,17 @@ class PrivilegedAnnotator:
     Options = PrivilegedOptions
     VERSION = "1.1.0"
 
-    def __init__(self, options: PrivilegedOptions) -> None:
+    error_budget = None  # it cannot fail
+
+    def __init__(self, options: PrivilegedOptions, workspace: Path | None = None) -> None:
         self.options = options
 
     @property
     def identity(self) -> AnnotatorIdentity:
-        return AnnotatorIdentity("privileged", self.VERSION, "sim-facts", PROMPT_TEMPLATE_HASH)
+        return AnnotatorIdentity("privileged", self.VERSION, "sim-facts", "none")  # it reads no prompt
+
+    def probe(self) -> None:
+        """Always ready: it needs nothing but the request."""
 
     def annotate(self, requests: Sequence[AnnotationRequest]) -> list[AnnotationResponse]:
         return [AnnotationResponse(r.request_id, self._write(r)) for r in requests]

@@ -1,41 +1,31 @@
-"""The paper's composite annotation prompt: instruction, recent frames, prior memory, expert trajectory, format."""
+"""The paper's composite annotation prompt, from a versioned template file in `annotators/templates/`.
+
+Five parts: the instruction, the last k frames as images, the prior memory, the expert trajectory in words and
+numbers, and the format requirements; optionally grounding hints from the privileged facts. A template is plain text
+with `{field}` slots and one `{images}` line where the frames go; its hash is part of the annotator's identity (and so
+of the manifest), and model-backed annotators cache by the composed prompt, so editing a template never reuses
+answers given to another one. A new wording is a new file (`nav_adacot_v2.txt`), never an edit of a published one.
+"""
 
 from __future__ import annotations
 
 import hashlib
 import math
+import re
+from dataclasses import dataclass
+from functools import cache
+from pathlib import Path
 
 import numpy as np
 
-from annotators.records import MANOEUVRES
+from annotators.records import MANOEUVRES, AnnotationRequest, bearing_words, category_phrase
+from sim.records import StepFacts
 
-HISTORY_FRAMES = 10
-
-FORMAT_REQUIREMENTS = (
-    "Answer in exactly this format and nothing else:\n"
-    "<think>Your step-by-step reasoning about what you see, what you remember and where to go. "
-    "Only name objects that are visible in the frames or mentioned in the memory. "
-    'Include the sentence "Goal: visible." or "Goal: not visible." '
-    'and end with "Decision: <manoeuvre>." where <manoeuvre> is one of: '
-    + ", ".join(MANOEUVRES)
-    + ".</think>\n"
-    "<summary>One or two sentences describing the current surroundings, to be remembered later.</summary>"
-)
-
-PROMPT_TEMPLATE = (
-    "You are the reasoning module of a robot performing the navigation task: {task}.\n"
-    "Instruction: {instruction}\n"
-    "You are given the most recent {frame_count} egocentric frames, oldest first; the last one is the current view."
-    "{goal_image_note}\n"
-    "Memory of the episode so far: {memory}\n"
-    "The expert will move along these waypoints (robot frame: x ahead, y left, metres; heading in degrees): "
-    "{trajectory_numbers}\n"
-    "In words: {trajectory_words}\n"
-    "Explain why this is the right move.\n"
-    "{format_requirements}"
-)
-
-PROMPT_TEMPLATE_HASH = hashlib.sha256((PROMPT_TEMPLATE + FORMAT_REQUIREMENTS).encode()).hexdigest()[:16]
+MAX_HISTORY_FRAMES = 32  # frames a request carries; each annotator sends its own last k of them
+DEFAULT_TEMPLATE = "nav_adacot_v1"
+TEMPLATES_DIR = Path(__file__).resolve().parent / "templates"
+_IMAGES_SLOT = "{images}"
+_NAME = re.compile(r"[a-z0-9_]+")
 
 
 def trajectory_numbers(trajectory: np.ndarray) -> str:
@@ -55,23 +45,77 @@ def trajectory_words(trajectory: np.ndarray, stop: bool) -> str:
     return f"travel {math.hypot(x, y):.1f} m ({x:.1f} m ahead, {abs(y):.1f} m to the {side}), {turn_words}."
 
 
-def compose_prompt(
-    *,
-    task: str,
-    instruction: str,
-    frame_count: int,
-    has_goal_image: bool,
-    memory: str,
-    trajectory: np.ndarray,
-    stop: bool,
-) -> str:
-    return PROMPT_TEMPLATE.format(
-        task=task,
-        instruction=instruction,
-        frame_count=frame_count,
-        goal_image_note=" A photo of the goal is attached after the frames." if has_goal_image else "",
-        memory=memory or "(nothing yet)",
-        trajectory_numbers=trajectory_numbers(trajectory),
-        trajectory_words=trajectory_words(trajectory, stop),
-        format_requirements=FORMAT_REQUIREMENTS,
-    )
+def grounding_hints(facts: StepFacts) -> str:
+    """The simulator's facts about the current view, for models that should ground their reasoning in them."""
+    seen = [
+        f"{v.color} {category_phrase(v.category)} {bearing_words(v)} at {v.distance:.1f} m".strip()
+        for v in sorted(facts.visible, key=lambda v: (-v.pixel_fraction, v.instance_id))
+    ]
+    parts = [
+        f"you are in the {facts.room_type.replace('_', ' ')}",
+        f"visible now: {'; '.join(seen) if seen else 'no notable objects'}",
+        f"goal visible: {'yes' if facts.goal_visible else 'no'}",
+    ]
+    if facts.in_doorway:
+        parts.append("you are in a doorway")
+    if facts.room_exits > 1:
+        parts.append(f"this room has {facts.room_exits} exits")
+    return "Facts from the simulator (reliable): " + ", ".join(parts) + ".\n"
+
+
+@dataclass(frozen=True)
+class ComposedPrompt:
+    """A prompt as the chat message is built: text, then the images (frames oldest first, goal photo last), text."""
+
+    before_images: str
+    images: tuple[np.ndarray, ...]
+    after_images: str
+
+
+def template_names() -> tuple[str, ...]:
+    return tuple(sorted(p.stem for p in TEMPLATES_DIR.glob("*.txt")))
+
+
+@dataclass(frozen=True)
+class PromptTemplate:
+    name: str
+    text: str
+
+    @property
+    def hash(self) -> str:
+        return hashlib.sha256(self.text.encode()).hexdigest()[:16]
+
+    @classmethod
+    def load(cls, name: str) -> PromptTemplate:
+        """The template `annotators/templates/<name>.txt`; ValueError naming the known ones otherwise."""
+        return _load_template(name)
+
+    def compose(self, request: AnnotationRequest, frames: int, hints: bool) -> ComposedPrompt:
+        shown = request.frames[-frames:]
+        fields = {
+            "task": request.task,
+            "instruction": request.instruction,
+            "frame_count": len(shown),
+            "goal_image_note": " A photo of the goal is attached after the frames."
+            if request.goal_image is not None else "",
+            "memory": request.memory or "(nothing yet)",
+            "trajectory_numbers": trajectory_numbers(request.trajectory),
+            "trajectory_words": trajectory_words(request.trajectory, request.stop),
+            "hints": grounding_hints(request.facts) if hints else "",
+            "manoeuvres": ", ".join(MANOEUVRES),
+        }
+        before, after = self.text.split(_IMAGES_SLOT)
+        images = shown + ((request.goal_image,) if request.goal_image is not None else ())
+        return ComposedPrompt(before.format(**fields).rstrip("\n"), images, after.format(**fields).lstrip("\n"))
+
+
+@cache
+def _load_template(name: str) -> PromptTemplate:
+    known = ", ".join(template_names())
+    path = TEMPLATES_DIR / f"{name}.txt"
+    if not _NAME.fullmatch(name) or not path.is_file():
+        raise ValueError(f"template: unknown prompt template {name!r} (known: {known})")
+    text = path.read_text()
+    if text.count(_IMAGES_SLOT) != 1:
+        raise ValueError(f"template: {path.name} must hold exactly one {_IMAGES_SLOT} slot")
+    return PromptTemplate(name, text)

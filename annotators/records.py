@@ -13,7 +13,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from sim.records import StepFacts
+from sim.records import StepFacts, VisibleInstance
 
 FORWARD, TURN_LEFT, TURN_RIGHT, STOP = "forward", "turn left", "turn right", "stop"
 MANOEUVRES = (FORWARD, TURN_LEFT, TURN_RIGHT, STOP)
@@ -74,6 +74,15 @@ def category_phrase(category: str) -> str:
     return category.replace("_", " ")
 
 
+def bearing_words(instance: VisibleInstance) -> str:
+    """Which side of the robot an instance is on, in words."""
+    if instance.bearing_deg > 20:
+        return "on the left"
+    if instance.bearing_deg < -20:
+        return "on the right"
+    return "ahead"
+
+
 @dataclass(frozen=True)
 class AnnotatorIdentity:
     name: str
@@ -88,7 +97,8 @@ class AnnotatorIdentity:
 
 @dataclass(frozen=True)
 class AnnotationRequest:
-    """The composite prompt for one step, plus the privileged context filters and offline annotators use."""
+    """Everything the composite prompt of one step is made of (annotators compose it with their template), plus the
+    privileged context that filters, grounding hints and offline annotators use."""
 
     request_id: str  # the step's sample_id
     episode_id: str
@@ -97,12 +107,12 @@ class AnnotationRequest:
     instruction: str
     goal_category: str
     goal_description: str
-    frames: tuple[np.ndarray, ...]  # the most recent frames, oldest first, current frame last
+    frames: tuple[np.ndarray, ...]  # up to the most recent MAX_HISTORY_FRAMES frames, oldest first, current last
     goal_image: np.ndarray | None
     memory: str  # prior linguistic memory of the episode
     trajectory: np.ndarray  # (n, 3) expert waypoints in the robot frame
     manoeuvre: str  # the expert's next manoeuvre, one of MANOEUVRES
-    prompt: str  # the full text prompt (instruction, memory, trajectory, format requirements)
+    stop: bool  # the expert stops at this step
     facts: StepFacts
     seen_before: tuple[str, ...]  # categories visible at earlier steps of the episode
     seed: int  # for annotators that vary their phrasing
@@ -113,7 +123,9 @@ class AnnotationRequest:
 class AnnotationResponse:
     request_id: str
     text: str  # raw model output; untrusted
-    error: str | None = None  # set when the annotator failed; the text is then not content
+    # A short snake_case reason when the annotator failed (timeout, http_429, malformed, truncated, ...); the text is
+    # then a diagnostic excerpt for the drop ledger, never content.
+    error: str | None = None
 
 
 @dataclass(frozen=True)

@@ -2,20 +2,29 @@
 
 from __future__ import annotations
 
+import re
 from dataclasses import dataclass
 
 from annotators.records import named_categories
 from filters.base import Annotation, Filter, Measurement, NoOptions, register_filter
 
 MISSING = -1.0  # score of a measurement whose input is absent
+# Reasons the model-backed annotators give for a failed call (http_<status> for any HTTP error status).
+ANNOTATOR_FAILURES = ("timeout", "connection", "http_<status>", "malformed", "empty", "truncated")
+_FAILURE_CODE = re.compile(r"[a-z][a-z0-9_]{0,39}")
 
 
 @register_filter
 class FormatFilter(Filter):
-    """Both tag pairs present, balanced and non-empty; a failed annotator call is never content."""
+    """Both tag pairs present, balanced and non-empty; a failed annotator call is never content.
+
+    A failed call is dropped with the annotator's own reason (timeout, http_429, truncated, ...), or
+    `annotator_error` when that reason is not a short snake_case code.
+    """
 
     name = "format"
     reasons = (
+        *ANNOTATOR_FAILURES,
         "annotator_error",
         "missing_think",
         "missing_summary",
@@ -26,8 +35,9 @@ class FormatFilter(Filter):
     Options = NoOptions
 
     def _problems(self, annotation: Annotation) -> list[str]:
-        if annotation.response.error is not None:
-            return ["annotator_error"]
+        error = annotation.response.error
+        if error is not None:
+            return [error if _FAILURE_CODE.fullmatch(error) else "annotator_error"]
         parsed = annotation.parsed
         problems = list(parsed.problems)
         if parsed.think == "":

@@ -20,10 +20,10 @@ from typing import Any
 
 from tqdm import tqdm
 
-from annotators import build_annotator
+from annotators import ErrorBudget, ErrorBudgetExceeded, build_annotator
 from filters import filter_class
-from navdata.executors import make_executor
-from navdata.fsutil import write_json_atomic, write_text_atomic
+from navdata.executors import Executor, UnitFailed, WorkersLost, make_executor
+from navdata.fsutil import atomic_path, write_json_atomic, write_text_atomic
 from navdata.manifest import (
     FORMAT,
     LEDGER,
@@ -46,7 +46,15 @@ from navdata.shards import (
     write_step_shards,
 )
 from navdata.stages import Counters
-from navdata.units import EpisodeSource, UnitJob, UnitPaths, read_marker, run_unit, sim_episodes
+from navdata.units import (
+    EpisodeSource,
+    UnitJob,
+    UnitPaths,
+    annotator_workspace,
+    read_marker,
+    run_unit,
+    sim_episodes,
+)
 
 WORK_DIR = ".work"
 BUILD_STATE = f"{WORK_DIR}/build.json"
@@ -56,6 +64,10 @@ _REPO = Path(__file__).resolve().parent.parent
 
 class BuildRefused(Exception):
     """The output directory cannot be used for this build (one line for the user)."""
+
+
+class BuildFailed(Exception):
+    """A unit raised (not retried), or its workers kept dying past the retry budget (one line for the user)."""
 
 
 @dataclass
@@ -148,10 +160,12 @@ def build(
     out: Path,
     *,
     workers: int = 1,
+    executor: Executor | None = None,
     overwrite: bool = False,
     progress: bool = True,
     source: EpisodeSource = sim_episodes,
 ) -> BuildOutcome:
+    """Build `recipe` into `out` on `executor` (default: `workers` local processes); rerunning resumes."""
     started = time.perf_counter()
     out = Path(out).resolve()
     digest = recipe_hash(recipe)
@@ -161,19 +175,61 @@ def build(
         return BuildOutcome(manifest, 0, 0, already_complete=True)
     work_dir = out / WORK_DIR
     units = plan_units(recipe)
-    markers = {u.unit_id: m for u in units if (m := read_marker(work_dir, u.unit_id, digest)) is not None}
-    pending = [UnitJob(recipe, digest, u, work_dir, source) for u in units if u.unit_id not in markers]
+    # a unit whose annotator calls failed is redone on resume: its good answers come from the annotator's cache, so
+    # only the failed requests are sent again
+    markers = {u.unit_id: m for u in units if (m := read_marker(work_dir, u.unit_id, digest)) is not None
+               and not m["stages"]["annotation"].get("annotator_errors")}
+    pending = [u for u in units if u.unit_id not in markers]
+    executor = executor or make_executor(workers)
+    annotator = build_annotator(recipe.annotator.name, recipe.annotator.options)
     bars = _Progress(sum(u.count for u in units), progress)
     for marker in markers.values():
         bars.advance(marker)
+    ran: list[dict[str, Any]] = []
     try:
-        for marker in make_executor(workers).map_unordered(run_unit, pending):
-            markers[marker["unit"]["unit_id"]] = marker
-            bars.advance(marker)
+        if pending:
+            with executor:
+                # a served annotator (a model in an actor pool) is probed where it runs, not here
+                served = executor.annotator_for(recipe.annotator, annotator_workspace(work_dir))
+                if served is None:
+                    annotator.probe()  # an annotator that cannot work at all stops the build before any unit runs
+                jobs = [UnitJob(recipe, digest, u, work_dir, source, served) for u in pending]
+                for marker in executor.map_unordered(run_unit, jobs):
+                    markers[marker["unit"]["unit_id"]] = marker
+                    bars.advance(marker)
+                    ran.append(marker)
+                    _check_error_budget(annotator.error_budget, ran)
+    except UnitFailed as failure:
+        raise BuildFailed(_unit_failure(work_dir, failure)) from None
+    except WorkersLost as lost:
+        raise BuildFailed(f"unit {lost.item.unit.unit_id}: its workers kept dying ({lost}); "
+                          "rerun the same command to resume") from None
     finally:
         bars.close()
-    manifest = assemble(out, recipe, digest, units, markers, workers, time.perf_counter() - started)
+    manifest = assemble(out, recipe, digest, units, markers, executor.describe(), time.perf_counter() - started)
     return BuildOutcome(manifest, len(pending), len(units) - len(pending))
+
+
+def _unit_failure(work_dir: Path, failure: UnitFailed) -> str:
+    """The one line reporting an application error; the traceback goes to a file inside the output."""
+    unit_id = failure.item.unit.unit_id
+    log = work_dir / "errors" / f"{unit_id}.txt"
+    write_text_atomic(log, failure.traceback_text)
+    return f"unit {unit_id} raised {failure.summary} (not retried; traceback in {log})"
+
+
+def _check_error_budget(budget: ErrorBudget | None, ran: list[dict[str, Any]]) -> None:
+    """Failed annotator requests over the units run by this invocation (a resume starts afresh) against the budget."""
+    failed = sum(m["stages"]["annotation"].get("annotator_errors", 0) for m in ran)
+    requested = sum(m["stages"]["annotation"]["total"] for m in ran)
+    if budget is not None and budget.exceeded(failed, requested):
+        reasons: Counter[str] = Counter()
+        for marker in ran:
+            reasons.update({k.removeprefix("annotator_error_"): v for k, v in marker["stages"]["annotation"].items()
+                            if k.startswith("annotator_error_")})
+        raise ErrorBudgetExceeded(
+            f"{failed} of {requested} annotation requests failed ({', '.join(f'{r} {n}' for r, n in reasons.items())})"
+            f", past the error budget of {budget.describe()}; fix the annotator and rerun the same command to resume")
 
 
 def _sum_stages(markers: list[dict[str, Any]]) -> dict[str, dict[str, int]]:
@@ -192,7 +248,7 @@ def _remove_stale(directory: Path, keep: set[Path]) -> None:
 
 def assemble(
     out: Path, recipe: Recipe, digest: str, units: list[WorkUnit], markers: dict[str, dict[str, Any]],
-    workers: int, build_seconds: float,
+    executor: dict[str, Any], build_seconds: float,
 ) -> dict[str, Any]:
     """Write shards, episode files, ledger, card and manifest from the finished units, in plan order."""
     assemble_started = time.perf_counter()
@@ -216,7 +272,10 @@ def assemble(
     _remove_stale(out / DATA_DIR, set(step_files))
     _remove_stale(out / EPISODES_DIR, set(episode_files))
     ledger = out / LEDGER
-    write_text_atomic(ledger, "".join(UnitPaths.of(work_dir, u.unit_id).ledger.read_text() for u in units))
+    with atomic_path(ledger) as tmp, tmp.open("wb") as sink:  # streamed: the drops are never all in memory
+        for unit in units:
+            with UnitPaths.of(work_dir, unit.unit_id).ledger.open("rb") as part:
+                shutil.copyfileobj(part, sink)
 
     files = {
         "data": [file_entry(out, p) | {"split": p.name.split("-")[0]} for p in step_files],
@@ -252,7 +311,9 @@ def assemble(
         "files": files,
         "content_hash": content_hash(files["data"] + files["episodes"]),
         "timings": {
-            "workers": workers,
+            "workers": executor["workers"],
+            "executor": executor,
+            **_worker_memory(ordered),
             "build_seconds": round(build_seconds + time.perf_counter() - assemble_started, 3),
             "assemble_seconds": round(time.perf_counter() - assemble_started, 3),
             "unit_seconds_by_stage": {k: round(v, 3) for k, v in sorted(unit_seconds.items())},
@@ -263,6 +324,17 @@ def assemble(
     write_json_atomic(out / MANIFEST, manifest)
     shutil.rmtree(work_dir / "units", ignore_errors=True)
     return manifest
+
+
+def _worker_memory(markers: list[dict[str, Any]]) -> dict[str, Any]:
+    """The largest peak RSS any worker process reported, and how many processes ran units."""
+    peaks: dict[str, float] = {}
+    for marker in markers:
+        worker = marker.get("worker")  # absent from markers written before units reported it
+        if worker:
+            key = f"{worker['host']}:{worker['pid']}"
+            peaks[key] = max(peaks.get(key, 0.0), worker["peak_rss_mib"])
+    return {"worker_peak_rss_mib": max(peaks.values(), default=None), "worker_processes": len(peaks)}
 
 
 def _human_bytes(n: float) -> str:

@@ -111,7 +111,9 @@ def run_render_scene(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
+    from navdata.audit_cli import register as register_audit_command
     from navdata.cli_build import register as register_build_commands
+    from navdata.cli_data import register as register_data_commands
     from sim.evaluate import POLICIES
     from sim.records import TASK_SPLITS, TASKS
 
@@ -124,6 +126,8 @@ def build_parser() -> argparse.ArgumentParser:
     sub = parser.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     register_build_commands(sub)
+    register_audit_command(sub)
+    register_data_commands(sub)
 
     ev = sub.add_parser(
         "eval", help="run a policy in closed loop and report SR/SPL (goal tasks) or SR/TR/CR (tracking)",

@@ -1,7 +1,10 @@
 """The `build` and `verify` subcommands; `register(subparsers)` adds them to the `navdata` CLI.
 
 Errors a user can cause (a bad recipe, a missing file, a refused output directory) print one line on stderr
-and exit with code 2; a verify mismatch exits with code 1.
+and exit with code 2, as does an annotator that cannot work at all (its server unreachable); a build whose
+annotator failures pass the recipe's error budget stops with one line and code 3 (rerun to resume); a unit that
+raised (never retried; its traceback is kept under .work/errors/) or whose workers kept dying stops the build with
+one line and code 4; a verify mismatch exits with code 1.
 """
 
 from __future__ import annotations
@@ -11,11 +14,13 @@ import dataclasses
 import sys
 from pathlib import Path
 
-from navdata.build import BuildRefused, build, summary_table
+from annotators import AnnotatorUnavailable, ErrorBudgetExceeded
+from navdata.build import BuildFailed, BuildRefused, build, summary_table
+from navdata.executors import EXECUTORS, ExecutorUnavailable, make_executor
 from navdata.manifest import VerifyError, verify
 from navdata.recipe import RecipeError, load_recipe
 
-USER_ERROR, VERIFY_FAILED = 2, 1
+USER_ERROR, VERIFY_FAILED, ANNOTATION_FAILED, BUILD_FAILED = 2, 1, 3, 4
 
 
 def _fail(message: str, code: int = USER_ERROR) -> int:
@@ -31,16 +36,26 @@ def _positive(text: str) -> int:
 
 
 def run_build(args: argparse.Namespace) -> int:
+    if args.ray_address is not None and args.executor != "ray":
+        return _fail("--ray-address needs --executor ray")
     try:
         recipe = load_recipe(args.recipe)
         if args.limit_episodes is not None:
             recipe = dataclasses.replace(recipe, limit_episodes=args.limit_episodes)
-        outcome = build(recipe, Path(args.out), workers=args.workers, overwrite=args.overwrite,
-                        progress=not args.quiet)
+        executor = make_executor(args.workers, args.executor, args.ray_address)
+        outcome = build(recipe, Path(args.out), executor=executor, overwrite=args.overwrite, progress=not args.quiet)
     except RecipeError as error:
         return _fail(f"recipe error: {error}")
     except BuildRefused as error:
         return _fail(f"build refused: {error}")
+    except AnnotatorUnavailable as error:
+        return _fail(f"annotator unavailable: {error}")
+    except ErrorBudgetExceeded as error:
+        return _fail(f"build stopped: {error}", ANNOTATION_FAILED)
+    except ExecutorUnavailable as error:
+        return _fail(f"executor unavailable: {error}")
+    except BuildFailed as error:
+        return _fail(f"build failed: {error}", BUILD_FAILED)
     if outcome.already_complete:
         print(f"{args.out}: already built from this recipe; nothing to do (check it with `navdata verify`).")
     elif outcome.units_resumed:
@@ -69,8 +84,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     )
     build_parser.add_argument("recipe", help="recipe YAML, e.g. manifests/mini.yaml")
     build_parser.add_argument("--out", required=True, help="output directory (everything is written inside it)")
-    build_parser.add_argument("--workers", type=_positive, default=1,
-                              help="local worker processes rendering work units in parallel (default 1)")
+    build_parser.add_argument("--executor", choices=EXECUTORS, default="local",
+                              help="local: worker processes on this machine (default); ray: tasks on a Ray cluster")
+    build_parser.add_argument("--workers", type=_positive, default=None,
+                              help="work units run in parallel (default: 1 for local, every CPU of the Ray cluster)")
+    build_parser.add_argument("--ray-address", default=None, metavar="auto|HOST:PORT",
+                              help="join this Ray cluster (default: RAY_ADDRESS, else start a local one for the build)")
     build_parser.add_argument("--limit-episodes", type=_positive, default=None, metavar="N",
                               help="build at most N episodes, spread over the recipe's units (changes the hash)")
     build_parser.add_argument("--overwrite", action="store_true",

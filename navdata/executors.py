@@ -1,55 +1,400 @@
-"""Executors run work units: in this process, or in local worker processes (spawned, headless GL).
+"""Executors run work units: in this process, in local worker processes (spawned, headless GL), or as tasks on
+a Ray cluster.
 
-An executor is anything with `map_unordered(fn, items)` yielding results as units finish; a Ray executor
-(a later issue) plugs in here.
+Every executor is a context manager whose `map_unordered(fn, items)` yields results as units finish, with a
+bounded number of units in flight so memory does not grow with the dataset. All of them tell two kinds of
+failure apart:
+- infrastructure (a worker process died, a node was lost): the unit runs again, at most `max_retries` times;
+  a unit is idempotent (atomic part files, marker last), so running it again never duplicates anything;
+- application (the unit raised: a bug, a recipe the simulator rejects): never retried; the executor stops and
+  raises `UnitFailed` once, with the unit's traceback.
+
+Annotators that declare a model (`model_resources(options)` on the annotator class, a Ray-style resource request
+such as `{"num_gpus": 1}`) are served by the Ray executor from an actor pool, so the model loads once per replica
+rather than once per unit; the other executors let each unit build its own annotator.
 """
 
 from __future__ import annotations
 
+import contextlib
+import itertools
+import logging
 import multiprocessing
+import os
+import re
+import shutil
+import socket
+import tempfile
+import traceback
+import zlib
+from collections import Counter, deque
 from collections.abc import Callable, Iterator, Sequence
-from concurrent.futures import FIRST_COMPLETED, ProcessPoolExecutor, wait
-from typing import Protocol, TypeVar
+from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
+from concurrent.futures.process import BrokenProcessPool
+from pathlib import Path
+from typing import Any, Protocol, TypeVar
 
+from annotators import Annotator, AnnotatorUnavailable, annotator_class, build_annotator
+from annotators.records import AnnotationRequest, AnnotationResponse, AnnotatorIdentity
 from navdata.headless import configure_headless_rendering
+from navdata.recipe import ComponentSpec
 
 Item = TypeVar("Item")
 Result = TypeVar("Result")
 
+EXECUTORS = ("local", "ray")
+MAX_RETRIES = 3  # runs of a unit after the first that infrastructure failures may cost
+
+
+class UnitFailed(Exception):
+    """A unit raised (an application error): not retried, the build stops."""
+
+    def __init__(self, item: Any, summary: str, traceback_text: str) -> None:
+        super().__init__(summary)
+        self.item, self.summary, self.traceback_text = item, summary, traceback_text
+
+
+class WorkersLost(Exception):
+    """The workers running a unit died more often than the retry budget allows (an infrastructure failure)."""
+
+    def __init__(self, item: Any, summary: str) -> None:
+        super().__init__(summary)
+        self.item = item
+
+
+class ExecutorUnavailable(Exception):
+    """The executor cannot run the build as asked (no cluster at the address, not enough GPUs): one line."""
+
 
 class Executor(Protocol):
+    def __enter__(self) -> Executor: ...
+
+    def __exit__(self, *exc_info: object) -> None: ...
+
+    def annotator_for(self, spec: ComponentSpec, workspace: Path | None) -> Annotator | None:
+        """An annotator served by the executor to every unit (already probed), or None: each unit builds its own."""
+        ...
+
     def map_unordered(self, fn: Callable[[Item], Result], items: Sequence[Item]) -> Iterator[Result]: ...
 
+    def describe(self) -> dict[str, Any]:
+        """What ran the build, for the manifest's timings."""
+        ...
 
-class InlineExecutor:
+
+def error_summary(error: BaseException) -> str:
+    """`Type: first line of the message`."""
+    lines = str(error).strip().splitlines()
+    return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
+
+
+def model_resources(spec: ComponentSpec) -> dict[str, float] | None:
+    """The resources one replica of the annotator's model needs, or None for an annotator without a model."""
+    declare = getattr(annotator_class(spec.name), "model_resources", None)
+    return None if declare is None else dict(declare(spec.options))
+
+
+class _InProcess:
+    """What the executors on this machine share: no setup, no served annotator."""
+
+    workers = 1
+
+    def __enter__(self) -> _InProcess:
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        return None
+
+    def annotator_for(self, spec: ComponentSpec, workspace: Path | None) -> Annotator | None:
+        return None
+
+    def describe(self) -> dict[str, Any]:
+        return {"kind": "local", "workers": self.workers}
+
+
+class InlineExecutor(_InProcess):
     def map_unordered(self, fn: Callable[[Item], Result], items: Sequence[Item]) -> Iterator[Result]:
         for item in items:
-            yield fn(item)
+            try:
+                result = fn(item)
+            except Exception as error:
+                raise UnitFailed(item, error_summary(error), traceback.format_exc()) from error
+            yield result
 
 
-class LocalProcessExecutor:
-    """`workers` spawned processes; at most 2 x workers units are in flight, so memory stays bounded."""
+class LocalProcessExecutor(_InProcess):
+    """`workers` spawned processes; at most 2 x workers units are in flight, so memory stays bounded.
 
-    def __init__(self, workers: int) -> None:
-        self.workers = workers
+    A worker that dies breaks the whole process pool and concurrent.futures cannot tell which unit it was running,
+    so every unit then in flight is charged one attempt and resubmitted to a fresh pool.
+    """
+
+    def __init__(self, workers: int, max_retries: int = MAX_RETRIES) -> None:
+        self.workers, self.max_retries = workers, max_retries
 
     def map_unordered(self, fn: Callable[[Item], Result], items: Sequence[Item]) -> Iterator[Result]:
+        pending: deque[tuple[int, Item]] = deque(enumerate(items))
+        attempts: Counter[int] = Counter()
         context = multiprocessing.get_context("spawn")
-        with ProcessPoolExecutor(self.workers, mp_context=context, initializer=configure_headless_rendering) as pool:
-            queue = iter(items)
-            running = set()
-            for item in queue:
-                running.add(pool.submit(fn, item))
-                if len(running) >= 2 * self.workers:
-                    break
+        while pending:
+            pool = ProcessPoolExecutor(self.workers, mp_context=context, initializer=configure_headless_rendering)
+            running: dict[Future[Result], tuple[int, Item]] = {}
+            broken = False
+            try:
+                while running or (pending and not broken):
+                    while pending and not broken and len(running) < 2 * self.workers:
+                        index, item = pending.popleft()
+                        try:
+                            running[pool.submit(fn, item)] = (index, item)
+                        except BrokenProcessPool:
+                            pending.appendleft((index, item))  # never started: no attempt charged
+                            broken = True
+                    if not running:
+                        break
+                    done, _ = wait(running, return_when=FIRST_COMPLETED)
+                    for future in done:
+                        index, item = running.pop(future)
+                        try:
+                            result = future.result()
+                        except BrokenProcessPool as error:
+                            broken = True
+                            attempts[index] += 1
+                            if attempts[index] > self.max_retries:
+                                raise WorkersLost(item, f"a worker process died under it {attempts[index]} times "
+                                                        f"({error_summary(error)})") from None
+                            pending.appendleft((index, item))
+                        except Exception as error:
+                            raise UnitFailed(item, error_summary(error), _remote_traceback(error)) from None
+                        else:
+                            yield result
+            finally:
+                pool.shutdown(wait=True, cancel_futures=True)
+
+
+def _remote_traceback(error: BaseException) -> str:
+    """The worker-side traceback concurrent.futures attaches to an exception raised in a worker process."""
+    remote = getattr(error.__cause__, "tb", None)
+    return remote if isinstance(remote, str) else "".join(traceback.format_exception(error))
+
+
+def worker_env() -> dict[str, str]:
+    """Environment of every Ray worker: one llvmpipe thread per render process, headless GL."""
+    return {"LP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+
+
+_ANSI = re.compile(r"\x1b\[[0-9;]*m")
+
+
+class RayExecutor:
+    """Work units as Ray tasks, one CPU each; at most `workers` units in flight (default: the cluster's CPUs).
+
+    With no address (and no RAY_ADDRESS) it starts a local cluster of `workers` CPUs for the build and stops it
+    afterwards; with one (`auto`, `HOST:PORT`) it joins that cluster and leaves it running. A process that was
+    already connected (`ray.init` called before) keeps its connection. Ray retries a task whose worker or node
+    died (`max_retries`); exceptions raised by the unit are not retried (`retry_exceptions=False`).
+    """
+
+    def __init__(self, workers: int | None = None, address: str | None = None,
+                 max_retries: int = MAX_RETRIES) -> None:
+        self.workers, self.max_retries = workers, max_retries
+        self.address = address or os.environ.get("RAY_ADDRESS") or None
+        self._connected_here = False
+        self._temp_dir: str | None = None
+        self._pool: list[Any] = []
+        self._pool_facts: dict[str, Any] | None = None
+
+    def __enter__(self) -> RayExecutor:
+        import ray
+
+        if not ray.is_initialized():
+            try:
+                if self.address is None:
+                    # a short private path: Ray's socket paths must stay under the 107-byte limit
+                    self._temp_dir = tempfile.mkdtemp(prefix="navdata-ray-")
+                    ray.init(num_cpus=self.workers, include_dashboard=False, logging_level=logging.WARNING,
+                             _temp_dir=self._temp_dir)
+                else:
+                    _check_reachable(self.address)  # Ray itself would retry an unreachable address for ever
+                    ray.init(address=self.address, logging_level=logging.WARNING)
+            except (ConnectionError, RuntimeError, ValueError) as error:
+                self._remove_temp_dir()
+                where = f"at {self.address}" if self.address else "locally"
+                raise ExecutorUnavailable(f"ray: cannot start or reach a cluster {where}: "
+                                          f"{error_summary(error)}") from None
+            self._connected_here = True
+        if self.workers is None:
+            self.workers = max(1, int(ray.cluster_resources().get("CPU", 1)))
+        return self
+
+    def __exit__(self, *exc_info: object) -> None:
+        import ray
+
+        if self._pool:
+            with contextlib.suppress(Exception):
+                served = ray.get([replica.served_requests.remote() for replica in self._pool], timeout=30)
+                self._pool_facts = (self._pool_facts or {}) | {"requests_served": sum(served)}
+            for replica in self._pool:
+                ray.kill(replica)
+            self._pool = []
+        if self._connected_here:
+            ray.shutdown()
+            self._connected_here = False
+        self._remove_temp_dir()
+
+    def _remove_temp_dir(self) -> None:
+        if self._temp_dir is not None:
+            shutil.rmtree(self._temp_dir, ignore_errors=True)
+            self._temp_dir = None
+
+    def annotator_for(self, spec: ComponentSpec, workspace: Path | None) -> Annotator | None:
+        """An actor pool for an annotator that declares a model: one replica per `num_gpus` GPUs in the cluster
+        when it asks for GPUs, else one replica; None (each unit builds its own) for the others."""
+        import ray
+        from ray.exceptions import RayError
+
+        resources = model_resources(spec)
+        if resources is None:
+            return None
+        gpus, cpus = float(resources.get("num_gpus", 0)), float(resources.get("num_cpus", 1))
+        cluster = ray.cluster_resources()
+        replicas = int(cluster.get("GPU", 0) // gpus) if gpus else 1
+        if replicas < 1:
+            raise ExecutorUnavailable(f"annotator {spec.name}: needs {gpus:g} GPU(s) per replica; "
+                                      f"the Ray cluster has {cluster.get('GPU', 0):g}")
+        if cpus * replicas >= cluster.get("CPU", 0):
+            raise ExecutorUnavailable(f"annotator {spec.name}: {replicas} replica(s) of {cpus:g} CPU(s) would leave "
+                                      f"none of the cluster's {cluster.get('CPU', 0):g} CPUs for rollouts")
+        server = ray.remote(_AnnotatorServer).options(
+            num_cpus=cpus, num_gpus=gpus, max_restarts=self.max_retries, max_task_retries=self.max_retries,
+            runtime_env={"env_vars": worker_env()},
+        )
+        self._pool = [server.remote(spec.name, spec.options, workspace) for _ in range(replicas)]
+        try:
+            ray.get([replica.probe.remote() for replica in self._pool])
+            identity = ray.get(self._pool[0].identity.remote())
+        except RayError as error:
+            cause = _innermost(error)
+            if isinstance(cause, AnnotatorUnavailable):
+                raise cause from None
+            raise ExecutorUnavailable(f"annotator {spec.name}: its model server did not start "
+                                      f"({error_summary(cause)})") from None
+        self._pool_facts = {"annotator": spec.name, "replicas": replicas, "num_cpus": cpus, "num_gpus": gpus}
+        return PooledAnnotator(self._pool, identity)
+
+    def map_unordered(self, fn: Callable[[Item], Result], items: Sequence[Item]) -> Iterator[Result]:
+        import ray
+        from ray.exceptions import RayError, RayTaskError
+
+        remote = ray.remote(num_cpus=1, max_retries=self.max_retries, retry_exceptions=False,
+                            runtime_env={"env_vars": worker_env()})(fn)
+        queue = iter(items)
+        running = {remote.remote(item): item for item in itertools.islice(queue, self.workers)}
+        try:
             while running:
-                done, running = wait(running, return_when=FIRST_COMPLETED)
-                for future in done:
-                    yield future.result()
-                    next_item = next(queue, None)
-                    if next_item is not None:
-                        running.add(pool.submit(fn, next_item))
+                (ref,), _ = ray.wait(list(running), num_returns=1)
+                item = running.pop(ref)
+                try:
+                    result = ray.get(ref)
+                except RayTaskError as error:
+                    cause = _innermost(error)
+                    if isinstance(cause, RayError):  # e.g. the annotator pool died under the unit
+                        raise WorkersLost(item, error_summary(cause)) from None
+                    raise UnitFailed(item, error_summary(cause), _ANSI.sub("", str(error))) from None
+                except RayError as error:
+                    raise WorkersLost(item, f"{error_summary(error)} (Ray retried it {self.max_retries} times)") \
+                        from None
+                for next_item in itertools.islice(queue, 1):
+                    running[remote.remote(next_item)] = next_item
+                yield result
+        finally:
+            _abandon(list(running))
+
+    def describe(self) -> dict[str, Any]:
+        facts: dict[str, Any] = {"kind": "ray", "workers": self.workers, "address": self.address or "local"}
+        return facts | ({"annotator_pool": self._pool_facts} if self._pool_facts else {})
 
 
-def make_executor(workers: int) -> Executor:
+def _check_reachable(address: str) -> None:
+    """Raise ConnectionError unless something listens at a `HOST:PORT` address (`auto` and `ray://` pass)."""
+    host, _, port = address.rpartition(":")
+    if address == "auto" or "://" in address or not port.isdigit():
+        return
+    try:
+        socket.create_connection((host, int(port)), timeout=5).close()
+    except OSError as error:
+        raise ConnectionError(f"nothing answers at {address} ({error.strerror or error})") from None
+
+
+def _innermost(error: BaseException) -> BaseException:
+    """The exception a chain of Ray task errors (a unit calling an actor that raised) started from."""
+    from ray.exceptions import RayTaskError
+
+    while isinstance(error, RayTaskError) and error.cause is not None:
+        error = error.cause
+    return error
+
+
+def _abandon(refs: list[Any]) -> None:
+    """Cancel the units still in flight and collect their outcomes, so Ray does not print them as unhandled."""
+    import ray
+
+    for ref in refs:
+        ray.cancel(ref)
+    for ref in refs:
+        with contextlib.suppress(Exception):
+            ray.get(ref, timeout=30)
+
+
+class _AnnotatorServer:
+    """One replica of a model-backed annotator inside a Ray actor: the model loads once and serves every unit."""
+
+    def __init__(self, name: str, options: Any, workspace: Path | None) -> None:
+        self.annotator = build_annotator(name, options, workspace)
+        self.served = 0
+
+    def probe(self) -> None:
+        self.annotator.probe()  # where the model runs: the driver may have no GPU at all
+
+    def identity(self) -> AnnotatorIdentity:
+        return self.annotator.identity
+
+    def annotate(self, requests: list[AnnotationRequest]) -> list[AnnotationResponse]:
+        responses = self.annotator.annotate(requests)
+        self.served += len(requests)
+        return responses
+
+    def served_requests(self) -> int:
+        return self.served
+
+
+class PooledAnnotator:
+    """Stands in for the annotator inside a unit: each batch goes to one replica of the pool.
+
+    The replica is chosen from the batch's first request id, so load spreads over the pool; which replica answers
+    never changes the answer, because annotators are deterministic given the request (and its seed).
+    """
+
+    def __init__(self, replicas: list[Any], identity: AnnotatorIdentity) -> None:
+        self.replicas, self._identity = replicas, identity
+
+    @property
+    def identity(self) -> AnnotatorIdentity:
+        return self._identity
+
+    def annotate(self, requests: Sequence[AnnotationRequest]) -> list[AnnotationResponse]:
+        import ray
+
+        if not requests:
+            return []
+        replica = self.replicas[zlib.crc32(requests[0].request_id.encode()) % len(self.replicas)]
+        return ray.get(replica.annotate.remote(list(requests)))
+
+
+def make_executor(workers: int | None = 1, kind: str = "local", address: str | None = None) -> Executor:
+    """`local`: this process (1 worker) or spawned processes; `ray`: a Ray cluster (None workers: all its CPUs)."""
+    if kind == "ray":
+        return RayExecutor(workers, address)
+    if kind != "local":
+        raise ValueError(f"unknown executor {kind!r} (known: {', '.join(EXECUTORS)})")
+    workers = workers or 1
     return InlineExecutor() if workers <= 1 else LocalProcessExecutor(workers)

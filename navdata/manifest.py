@@ -116,7 +116,7 @@ def _check_equal(name: str, recorded: Any, recomputed: Any) -> None:
     _check(recorded == recomputed, f"{name}: manifest says {recorded!r}, files give {recomputed!r}")
 
 
-def _check_stage_flow(stages: dict[str, dict[str, int]], facts: dict[str, Any]) -> None:
+def _check_stage_flow(stages: dict[str, dict[str, int]], facts: dict[str, Any], filters: list[str]) -> None:
     for name, counters in stages.items():
         _check(counters["total"] == counters["forwarded"] + counters["dropped"],
                f"stages.{name}: total != forwarded + dropped")
@@ -125,7 +125,8 @@ def _check_stage_flow(stages: dict[str, dict[str, int]], facts: dict[str, Any]) 
     _check_equal("stages.steps.total", stages["steps"]["total"], facts["steps"])
     _check_equal("stages.episodes.forwarded", stages["episodes"]["forwarded"], facts["episodes"])
     _check_equal("stages.think_selection.total", stages["think_selection"]["total"], facts["steps"])
-    flow = [name for name in stages if name == "annotation" or name.startswith("filter:")] + ["memory"]
+    # in pipeline order (the recipe's filter order): the manifest's JSON keys are sorted
+    flow = ["annotation", *(f"filter:{name}" for name in filters), "memory"]
     _check_equal("stages.annotation.total", stages["annotation"]["total"],
                  stages["think_selection"].get("selected", 0))
     for upstream, downstream in zip(flow, flow[1:], strict=False):
@@ -179,6 +180,6 @@ def verify(out: Path) -> dict[str, Any]:
     _check_equal("dataset.selected_ratio", manifest["dataset"].get("selected_ratio"), selected_ratio(selected, facts))
     episode_rows = sum(e["rows"] for e in files["episodes"])
     _check_equal("episodes rows", episode_rows, facts["episodes"])
-    _check_stage_flow(manifest["stages"], facts)
+    _check_stage_flow(manifest["stages"], facts, [f.name for f in recipe.filters])
     _check_equal("ledger reasons", ledger_reasons(out / LEDGER), facts["drops"])
     return manifest

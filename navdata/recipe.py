@@ -306,7 +306,18 @@ def parse_recipe(data: Any) -> Recipe:
     return recipe
 
 
+def parse_config(data: Any, cls: type, path: str = "") -> Any:
+    """Validate plain data into the config dataclass `cls` (recipe, mix spec, component options), with the same
+    one-line key-path errors as recipes (RecipeError)."""
+    return _to_dataclass(data, cls, path)
+
+
 def load_recipe(path: str | Path) -> Recipe:
+    return parse_recipe(load_yaml(path))
+
+
+def load_yaml(path: str | Path) -> Any:
+    """A YAML config file's data; an unreadable file or bad YAML is a one-line RecipeError."""
     path = Path(path)
     try:
         text = path.read_text()
@@ -320,7 +331,7 @@ def load_recipe(path: str | Path) -> Recipe:
         mark = getattr(error, "problem_mark", None)
         where = f" at line {mark.line + 1}" if mark else ""
         raise RecipeError(f"{path}: invalid YAML{where}") from None
-    return parse_recipe(data)
+    return data
 
 
 def recipe_to_dict(recipe: Recipe) -> dict[str, Any]:

@@ -21,7 +21,7 @@ from datasets import Features, Image, List, Value
 
 from navdata.fsutil import atomic_path
 from navdata.records import EpisodeSamples
-from sim.records import Episode, Pose
+from sim.records import Episode, Pose, Step
 
 SPLITS = ("train", "val", "test")
 DATA_DIR, EPISODES_DIR = "data", "episodes"
@@ -42,6 +42,7 @@ STEP_FEATURES = Features({
     "trajectory": List(List(Value("float32"), length=3)),
     "stop": Value("bool"),
     "expert_manoeuvre": Value("string"),
+    "visible": List(Value("string")),  # categories in view, largest first: grounding audits recompute from it
     "think": Value("bool"),
     "think_triggers": List(Value("string")),
     "cot": Value("string"),
@@ -85,6 +86,12 @@ def _pose(pose: Pose) -> dict[str, float]:
     return {"x": pose.x, "y": pose.y, "yaw": pose.yaw}
 
 
+def visible_categories(step: Step) -> list[str]:
+    """The categories in view at a step, by decreasing pixel share, each once."""
+    ranked = sorted(step.facts.visible, key=lambda v: (-v.pixel_fraction, v.instance_id))
+    return list(dict.fromkeys(v.category for v in ranked))
+
+
 def step_table(item: EpisodeSamples, jpeg_quality: int) -> pa.Table:
     episode = item.episode
     rows = [
@@ -103,6 +110,7 @@ def step_table(item: EpisodeSamples, jpeg_quality: int) -> pa.Table:
             "trajectory": np.asarray(s.step.trajectory, dtype=np.float32).tolist(),
             "stop": s.step.stop,
             "expert_manoeuvre": s.manoeuvre,
+            "visible": visible_categories(s.step),
             "think": s.think,
             "think_triggers": list(s.triggers),
             "cot": s.cot,
@@ -193,9 +201,18 @@ def write_step_shards(
 
 
 def write_episode_file(split: str, unit_files: Iterable[Path], out: Path, row_group_rows: int) -> Path:
-    tables = [pq.read_table(p, schema=EPISODE_SCHEMA) for p in unit_files]
+    """The split's episode rows, streamed unit file by unit file: at most one row group is held in memory, and the
+    row groups are the ones a single `write_table` of all rows would give."""
     path = out / EPISODES_DIR / shard_name(split, 0, 1)
-    write_table(pa.concat_tables(tables), path, row_group_rows)
+    with atomic_path(path) as tmp, pq.ParquetWriter(tmp, EPISODE_SCHEMA, compression="zstd") as writer:
+        held = pa.Table.from_pylist([], schema=EPISODE_SCHEMA)
+        for unit_file in unit_files:
+            held = pa.concat_tables([held, pq.read_table(unit_file, schema=EPISODE_SCHEMA)])
+            while held.num_rows >= row_group_rows:
+                writer.write_table(held.slice(0, row_group_rows), row_group_size=row_group_rows)
+                held = held.slice(row_group_rows)
+        if held.num_rows:
+            writer.write_table(held, row_group_size=row_group_rows)
     return path
 
 

@@ -14,12 +14,12 @@ from dataclasses import dataclass, field
 
 from annotators import Annotator
 from annotators.parse import parse_response
-from annotators.prompt import HISTORY_FRAMES, compose_prompt
+from annotators.prompt import MAX_HISTORY_FRAMES
 from annotators.records import AnnotationRequest, expert_manoeuvre
 from filters import Annotation, Filter, Verdict
 from navdata.recipe import ThinkSpec
 from navdata.records import EpisodeSamples, StepSample, sample_id_of
-from navdata.think import select_think_steps
+from navdata.think import NO_SIM_FACTS, select_think_steps
 from sim.records import Episode
 
 
@@ -93,7 +93,8 @@ class ThinkSelection:
     def run(self, episodes: Iterable[EpisodeSamples]) -> Iterator[EpisodeSamples]:
         for item in episodes:
             episode = item.episode
-            choices = select_think_steps(episode.steps, episode.task, episode.episode_id, self.spec, self.seed)
+            choices = select_think_steps(episode.steps, episode.task, episode.episode_id, self.spec, self.seed,
+                                         sim_facts=episode.info.get("facts") != NO_SIM_FACTS)
             for sample, choice in zip(item.samples, choices, strict=True):
                 sample.think, sample.triggers = choice.selected, choice.triggers
                 self.counters.extra["selected"] += choice.selected
@@ -118,6 +119,8 @@ class AnnotationBlock:
         for request, response in zip(requests, responses, strict=True):
             self.counters.forward()
             self.counters.extra["annotator_errors"] += response.error is not None
+            if response.error is not None:
+                self.counters.extra[f"annotator_error_{response.error}"] += 1
             yield Annotation(request, response, parse_response(response.text if response.error is None else ""))
 
 
@@ -218,7 +221,7 @@ class Labeling:
     def _request(self, item: EpisodeSamples, index: int, seen_before: tuple[str, ...]) -> AnnotationRequest:
         episode, sample = item.episode, item.samples[index]
         step = sample.step
-        frames = tuple(s.rgb for s in episode.steps[max(0, index + 1 - HISTORY_FRAMES) : index + 1])
+        frames = tuple(s.rgb for s in episode.steps[max(0, index + 1 - MAX_HISTORY_FRAMES) : index + 1])
         memory = self.memory.memory_before(episode.episode_id, step.index)
         goal_image = episode.goal.goal_image
         return AnnotationRequest(
@@ -234,10 +237,7 @@ class Labeling:
             memory=memory,
             trajectory=step.trajectory,
             manoeuvre=sample.manoeuvre,
-            prompt=compose_prompt(
-                task=episode.task, instruction=episode.instruction, frame_count=len(frames),
-                has_goal_image=goal_image is not None, memory=memory, trajectory=step.trajectory, stop=step.stop,
-            ),
+            stop=step.stop,
             facts=step.facts,
             seen_before=seen_before,
             seed=request_seed(self.seed, sample.sample_id),

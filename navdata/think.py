@@ -12,10 +12,13 @@ import hashlib
 from collections.abc import Sequence
 from dataclasses import dataclass
 
+from annotators.records import TURN_LEFT, TURN_RIGHT, expert_manoeuvre
 from navdata.recipe import ThinkSpec
 from sim.records import Step
 
 FILL_TRIGGER = "interval"
+# `Episode.info["facts"]` of episodes recorded without simulator facts (robot logs): their triggers come from motion
+NO_SIM_FACTS = "none"
 
 
 @dataclass(frozen=True)
@@ -50,14 +53,31 @@ def fired_triggers(steps: Sequence[Step], task: str, distractor_close_m: float) 
     return fired
 
 
+def motion_triggers(steps: Sequence[Step]) -> list[tuple[str, ...]]:
+    """Triggers derivable from the driven path alone: the start, the stop, and every turn decision (`branch`: the
+    next manoeuvre becomes a turn). Rooms, doorways and visibility are simulator facts a robot log lacks."""
+    fired: list[tuple[str, ...]] = []
+    previous = None
+    for i, step in enumerate(steps):
+        manoeuvre = expert_manoeuvre(step.trajectory, step.stop)
+        names = {
+            "episode_start": i == 0,
+            "branch": manoeuvre in (TURN_LEFT, TURN_RIGHT) and manoeuvre != previous,
+            "stop": step.stop or i == len(steps) - 1,
+        }
+        previous = manoeuvre
+        fired.append(tuple(name for name, on in names.items() if on))
+    return fired
+
+
 def _tie_break(seed: int, episode_id: str, index: int) -> str:
     return hashlib.sha256(f"{seed}/{episode_id}/{index}".encode()).hexdigest()
 
 
 def select_think_steps(
-    steps: Sequence[Step], task: str, episode_id: str, spec: ThinkSpec, seed: int
+    steps: Sequence[Step], task: str, episode_id: str, spec: ThinkSpec, seed: int, *, sim_facts: bool = True
 ) -> list[ThinkChoice]:
-    fired = fired_triggers(steps, task, spec.distractor_close_m)
+    fired = fired_triggers(steps, task, spec.distractor_close_m) if sim_facts else motion_triggers(steps)
     enabled = [tuple(t for t in names if t in spec.triggers) for names in fired]
     budget = round(spec.target_ratio * len(steps))
     priority = {name: rank for rank, name in enumerate(spec.triggers)}

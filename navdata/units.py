@@ -7,6 +7,9 @@ either finished completely or is redone from scratch on resume.
 from __future__ import annotations
 
 import json
+import os
+import resource
+import socket
 import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
@@ -16,7 +19,7 @@ from typing import Any, TypeVar
 import pyarrow as pa
 import pyarrow.parquet as pq
 
-from annotators import build_annotator
+from annotators import Annotator, build_annotator
 from filters import Annotation, Verdict, build_filter
 from navdata.fsutil import atomic_path, write_json_atomic, write_text_atomic
 from navdata.plan import WorkUnit
@@ -75,6 +78,7 @@ class UnitJob:
     unit: WorkUnit
     work_dir: Path
     source: EpisodeSource = sim_episodes
+    annotator: Annotator | None = None  # served by the executor (a Ray actor pool); None: the unit builds its own
 
 
 class _Stopwatch:
@@ -106,6 +110,11 @@ class _Stopwatch:
         return out
 
 
+def annotator_workspace(work_dir: Path) -> Path:
+    """Where the annotator keeps its state (the answer cache): inside the build's output, kept across resumes."""
+    return work_dir / "annotator"
+
+
 def ledger_entry(annotation: Annotation, verdict: Verdict) -> dict[str, Any]:
     request, response = annotation.request, annotation.response
     return {
@@ -122,16 +131,25 @@ def ledger_entry(annotation: Annotation, verdict: Verdict) -> dict[str, Any]:
     }
 
 
+def worker_facts() -> dict[str, Any]:
+    """Which process ran a unit, and its peak resident memory so far (it must not grow with the dataset)."""
+    peak_kib = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss  # KiB on Linux
+    return {"host": socket.gethostname(), "pid": os.getpid(), "peak_rss_mib": round(peak_kib / 1024, 1)}
+
+
 def run_unit(job: UnitJob) -> dict[str, Any]:
     """Build one unit's part files and marker; returns the marker's content."""
-    started = time.perf_counter()
+    started, cpu_started = time.perf_counter(), time.process_time()
     recipe, unit = job.recipe, job.unit
     paths = UnitPaths.of(job.work_dir, unit.unit_id)
     drops: list[dict[str, Any]] = []
     steps = StepExpansion()
     think = ThinkSelection(recipe.think, recipe.seed)
+    annotator = job.annotator
+    if annotator is None:
+        annotator = build_annotator(recipe.annotator.name, recipe.annotator.options, annotator_workspace(job.work_dir))
     labeling = Labeling(
-        annotator=build_annotator(recipe.annotator.name, recipe.annotator.options),
+        annotator=annotator,
         filters=[build_filter(f.name, f.options) for f in recipe.filters],
         memory_entries=recipe.memory.max_entries,
         window=recipe.work.annotation_batch,
@@ -170,7 +188,9 @@ def run_unit(job: UnitJob) -> dict[str, Any]:
             **{block.name: block.counters.as_dict() for block in labeling.blocks()},
         },
         "seconds": clock.exclusive()
-        | {"encode_write": round(write_seconds, 6), "unit": round(time.perf_counter() - started, 6)},
+        | {"encode_write": round(write_seconds, 6), "unit": round(time.perf_counter() - started, 6),
+           "unit_cpu": round(time.process_time() - cpu_started, 6)},  # CPU, not wall: unaffected by a busy machine
+        "worker": worker_facts(),
     }
     write_json_atomic(paths.marker, marker)
     return marker
