@@ -1,0 +1,132 @@
+"""The `mix` and `ingest-rosbag` subcommands; `register(subparsers)` adds them to the `navdata` CLI.
+
+Errors a user can cause (a bad MIX.yaml, a missing source, an unreadable bag, a refused output directory, an
+annotator that cannot work) print one line on stderr and exit with code 2; nothing complete-looking is left behind.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+USER_ERROR, ANNOTATION_FAILED = 2, 3
+
+
+def _fail(message: str, code: int = USER_ERROR) -> int:
+    print(message, file=sys.stderr)
+    return code
+
+
+def _positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError("must be > 0")
+    return value
+
+
+def _ratio(text: str) -> float:
+    value = float(text)
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError("must be in [0, 1]")
+    return value
+
+
+def _int_at_least(low: int):
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}")
+        return value
+
+    return parse
+
+
+def run_mix(args: argparse.Namespace) -> int:
+    from navdata.mix import MixError, load_mix, mix
+    from navdata.recipe import RecipeError
+
+    try:
+        manifest = mix(load_mix(args.mix), Path(args.out), overwrite=args.overwrite).manifest
+    except RecipeError as error:
+        return _fail(f"mix error: {error}")
+    except MixError as error:
+        return _fail(f"mix refused: {error}")
+    width = max(len(s["name"]) for s in manifest["sources"])
+    for s in manifest["sources"]:
+        requested = "" if s["ratio_requested"] is None else f" (asked {s['ratio_requested']:.3f})"
+        dropped = sum(s["dropped"].values())
+        print(f"  {s['name'].ljust(width)}  {s['kind']:<8} {s['rows_drawn']:>7} rows  share {s['ratio_achieved']:.3f}"
+              f"{requested}  dropped {dropped}  hash {s['content_hash'][:12]}")
+    print(f"{args.out}: {manifest['dataset']['rows']} rows in {len(manifest['files']['data'])} shards, content hash "
+          f"{manifest['content_hash'][:16]}")
+    return 0
+
+
+def run_ingest(args: argparse.Namespace) -> int:
+    from annotators import AnnotatorUnavailable, ErrorBudgetExceeded
+    from navdata.build import summary_table
+    from navdata.rosbag_ingest import DEFAULT_FILTERS, IngestError, IngestOptions, ingest, parse_option_pairs
+
+    try:
+        options = IngestOptions(
+            image_topic=args.image_topic, odom_topic=args.odom_topic, instruction=args.instruction, task=args.task,
+            goal=args.goal, goal_image=Path(args.goal_image) if args.goal_image else None,
+            annotator=args.annotator, annotator_options=parse_option_pairs(args.annotator_option),
+            filters=tuple(args.filter) if args.filter else DEFAULT_FILTERS, name=args.name, seed=args.seed,
+            step_spacing=args.step_spacing, turn_step_deg=args.turn_step_deg, horizon=args.horizon,
+            target_ratio=args.target_ratio, max_side=args.max_side,
+        )
+        manifest = ingest([Path(b) for b in args.bags], Path(args.out), options, overwrite=args.overwrite,
+                          progress=not args.quiet)
+    except IngestError as error:
+        return _fail(f"ingest refused: {error}")
+    except AnnotatorUnavailable as error:
+        return _fail(f"annotator unavailable: {error}")
+    except ErrorBudgetExceeded as error:
+        return _fail(f"ingest stopped: {error}", ANNOTATION_FAILED)
+    print(summary_table(manifest))
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    mix_parser = subparsers.add_parser(
+        "mix", help="mix built nav datasets with open-world video QA into one dataset",
+        description="Convert video QA sources (LLaVA-Video-178K, Video-R1, ScanQA) and draw from them and from "
+        "navdata builds by ratios or caps with a seed; write mixed Parquet shards in one schema, a drop ledger and "
+        "a manifest with every source's content hash and the ratios achieved.")
+    mix_parser.add_argument("mix", help="mix spec YAML, e.g. manifests/mix-example.yaml")
+    mix_parser.add_argument("--out", required=True, help="output directory (everything is written inside it)")
+    mix_parser.add_argument("--overwrite", action="store_true", help="replace what an earlier mix wrote in --out")
+    mix_parser.set_defaults(handler=run_mix)
+
+    ingest_parser = subparsers.add_parser(
+        "ingest-rosbag", help="turn ROS1/ROS2 robot logs into annotated step shards",
+        description="Read camera frames and odometry from ROS bags (one episode per bag), label each step with the "
+        "path actually driven, then run the build's think selection, VLM annotation, filters and shard writing.")
+    ingest_parser.add_argument("bags", nargs="+", metavar="BAG", help="ROS1 .bag files or ROS2 bag folders")
+    ingest_parser.add_argument("--out", required=True, help="output directory (everything is written inside it)")
+    ingest_parser.add_argument("--image-topic", required=True, help="sensor_msgs Image or CompressedImage topic")
+    ingest_parser.add_argument("--odom-topic", required=True, help="nav_msgs Odometry topic")
+    ingest_parser.add_argument("--instruction", required=True, help="the instruction the robot was following")
+    ingest_parser.add_argument("--task", choices=("objectnav", "imagenav", "track"), default="objectnav")
+    ingest_parser.add_argument("--goal", default=None, help="the goal in words (default: the instruction)")
+    ingest_parser.add_argument("--goal-image", default=None, help="imagenav: the goal photo")
+    ingest_parser.add_argument("--annotator", default="openai", help="registered VLM annotator (default openai)")
+    ingest_parser.add_argument("--annotator-option", action="append", default=[], metavar="KEY=VALUE",
+                               help="annotator option, repeatable (e.g. base_url=http://127.0.0.1:8000/v1)")
+    ingest_parser.add_argument("--filter", action="append", default=[], metavar="NAME",
+                               help="filter to apply, repeatable (default: format, think_length, summary_length, "
+                               "expert_agreement)")
+    ingest_parser.add_argument("--name", default="rosbag-ingest", help="dataset name")
+    ingest_parser.add_argument("--seed", type=_int_at_least(0), default=0)
+    ingest_parser.add_argument("--step-spacing", type=_positive_float, default=0.25, metavar="M",
+                               help="metres driven between steps (default 0.25)")
+    ingest_parser.add_argument("--turn-step-deg", type=_positive_float, default=30.0, metavar="DEG",
+                               help="degrees turned between steps (default 30)")
+    ingest_parser.add_argument("--horizon", type=_int_at_least(1), default=8, help="waypoints per label")
+    ingest_parser.add_argument("--target-ratio", type=_ratio, default=0.16, help="share of think steps")
+    ingest_parser.add_argument("--max-side", type=_int_at_least(16), default=640, help="shrink larger frames")
+    ingest_parser.add_argument("--overwrite", action="store_true", help="replace an earlier ingestion in --out")
+    ingest_parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    ingest_parser.set_defaults(handler=run_ingest)
