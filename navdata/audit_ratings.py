@@ -1,0 +1,143 @@
+"""Human ratings of annotations: a blind sample for raters (JSONL), and their verdicts read back and set against
+what the filters decided.
+
+The exported lines do not say whether the filters kept or dropped an annotation, so raters judge the text and
+the frames alone; the filters' decision is looked up again from the dataset when the ratings come back.
+"""
+
+from __future__ import annotations
+
+import json
+import random
+from collections import Counter
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from navdata.audit import AnnotationView, AuditError, Dataset, annotations
+from navdata.audit_plots import data_uri
+from navdata.fsutil import write_text_atomic
+
+VERDICTS = ("good", "bad")
+FILTER_DECISIONS = ("kept", "dropped")
+
+
+def pick_for_rating(views: list[AnnotationView], n: int, seed: int) -> list[AnnotationView]:
+    """Up to `n` annotations, half of them dropped ones where there are enough, in a seeded random order:
+    a sample of kept ones alone could not show whether the filters drop good annotations."""
+    rng = random.Random(seed)
+    dropped = [a for a in views if not a.kept]
+    kept = [a for a in views if a.kept]
+    take_dropped = min(len(dropped), n // 2)
+    chosen = rng.sample(dropped, take_dropped)
+    chosen += rng.sample(kept, min(len(kept), n - take_dropped))
+    if len(chosen) < n:  # few kept ones: fill with more dropped ones
+        rest = [a for a in dropped if a not in chosen]
+        chosen += rng.sample(rest, min(len(rest), n - len(chosen)))
+    rng.shuffle(chosen)
+    return chosen
+
+
+def rater_line(ds: Dataset, view: AnnotationView, frames: int) -> dict[str, Any]:
+    row = ds.rows[view.index]
+    episode = ds.episodes[row["episode_id"]]
+    return {
+        "sample_id": row["sample_id"],
+        "dataset": ds.name,
+        "content_hash": ds.manifest.get("content_hash", ""),
+        "episode_id": row["episode_id"],
+        "step": row["step"],
+        "task": row["task"] + (f"/{row['task_split']}" if row["task_split"] else ""),
+        "instruction": row["instruction"],
+        "goal": episode["goal_description"],
+        "memory": row["memory"],
+        "reasoning": view.think or view.raw,
+        "summary": view.summary,
+        "expert_manoeuvre": row["expert_manoeuvre"],
+        "visible": row.get("visible"),
+        "frames": [data_uri("image/jpeg", ds.image_bytes(i)) for i in ds.history(view.index, frames)],
+        "verdict": None,
+        "verdict_options": list(VERDICTS),
+        "rater": "",
+        "comment": "",
+    }
+
+
+def export_sample(ds: Dataset, n: int, seed: int, out: Path, frames: int) -> int:
+    """Write `n` blind rater lines to `out` (atomically); returns how many were written."""
+    chosen = pick_for_rating(annotations(ds), n, seed)
+    if not chosen:
+        raise AuditError(f"{ds.root}: no annotations to rate")
+    lines = [json.dumps(rater_line(ds, view, frames), ensure_ascii=False) + "\n" for view in chosen]
+    write_text_atomic(out, "".join(lines))
+    return len(lines)
+
+
+@dataclass(frozen=True)
+class Rating:
+    sample_id: str
+    verdict: str
+    rater: str
+    decision: str  # what the filters did: kept or dropped
+    filter: str
+    reason: str
+
+
+def read_ratings(path: Path, ds: Dataset) -> tuple[list[Rating], int]:
+    """The rated lines of a ratings file for `ds` and the count of lines left unrated; AuditError naming the
+    first bad line."""
+    views = {ds.rows[a.index]["sample_id"]: a for a in annotations(ds)}
+    try:
+        text = path.read_text()
+    except FileNotFoundError:
+        raise AuditError(f"{path}: ratings file not found") from None
+    except (OSError, UnicodeDecodeError) as error:
+        raise AuditError(f"{path}: cannot read ratings ({error})") from None
+    ratings, unrated = [], 0
+    for number, line in enumerate(text.splitlines(), 1):
+        if not line.strip():
+            continue
+        where = f"{path}:{number}"
+        try:
+            entry = json.loads(line)
+        except json.JSONDecodeError:
+            raise AuditError(f"{where}: not a JSON line") from None
+        if not isinstance(entry, dict) or not isinstance(entry.get("sample_id"), str):
+            raise AuditError(f"{where}: not a rating (a JSON object with sample_id and verdict)")
+        verdict = entry.get("verdict")
+        if verdict in (None, ""):
+            unrated += 1
+            continue
+        if verdict not in VERDICTS:
+            raise AuditError(f"{where}: verdict must be one of {', '.join(VERDICTS)} or null, got {verdict!r}")
+        view = views.get(entry["sample_id"])
+        if view is None:
+            raise AuditError(f"{where}: sample {entry['sample_id']} is not an annotation of {ds.root}")
+        ratings.append(Rating(entry["sample_id"], verdict, str(entry.get("rater") or "anonymous"),
+                              "kept" if view.kept else "dropped", view.filter, view.reason))
+    if not ratings:
+        raise AuditError(f"{path}: no rated lines (set verdict to {' or '.join(VERDICTS)})")
+    return ratings, unrated
+
+
+def agreement(ratings: list[Rating], unrated: int) -> dict[str, Any]:
+    """Raters against the filters: confusion counts, agreement (good=kept, bad=dropped) and Cohen's kappa."""
+    confusion = Counter((r.verdict, r.decision) for r in ratings)
+    n = len(ratings)
+    agree = confusion["good", "kept"] + confusion["bad", "dropped"]
+    p_good = (confusion["good", "kept"] + confusion["good", "dropped"]) / n
+    p_kept = (confusion["good", "kept"] + confusion["bad", "kept"]) / n
+    chance = p_good * p_kept + (1 - p_good) * (1 - p_kept)
+    by_reason: dict[str, Counter[str]] = {}
+    for r in ratings:
+        if r.decision == "dropped":
+            by_reason.setdefault(f"{r.filter}: {r.reason}", Counter())[r.verdict] += 1
+    return {
+        "rated": n,
+        "unrated": unrated,
+        "raters": dict(Counter(r.rater for r in ratings).most_common()),
+        "confusion": {v: {d: confusion[v, d] for d in FILTER_DECISIONS} for v in VERDICTS},
+        "agreement": agree / n,
+        "kappa": (agree / n - chance) / (1 - chance) if chance < 1 else None,
+        "dropped_by_reason": {k: {v: c[v] for v in VERDICTS} for k, c in sorted(by_reason.items())},
+    }

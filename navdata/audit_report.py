@@ -1,0 +1,374 @@
+"""The audit report: one self-contained HTML page (images and charts embedded as data URIs, no scripts run).
+
+All text from the dataset (reasoning, summaries, instructions, ledger details) is untrusted model or user text and
+goes through `html.escape`; the figures are embedded once more as JSON (with `<`, `>` and `&` escaped) so tools
+can read what the page shows.
+"""
+
+from __future__ import annotations
+
+import html
+import json
+import random
+from collections.abc import Callable, Sequence
+from typing import Any
+
+from navdata.audit import AnnotationView, Audit, num, pct
+from navdata.audit_plots import COLOURS, bars, data_uri, histograms, step_map
+from sim.mjcf import CAMERA_PRESETS
+
+FIGURES_ID = "audit-figures"
+CSP = "default-src 'none'; img-src data:; style-src 'unsafe-inline'"  # even a missed escape could not run a script
+
+
+def e(value: Any) -> str:
+    return html.escape(str(value), quote=True)
+
+
+def choose_samples(audits: Sequence[Audit], n: int, seed: int) -> list[list[AnnotationView]]:
+    """`n` kept annotations of the first dataset (seeded); for a second dataset the same steps where it
+    annotated them too (two annotators on one recipe show the same step side by side), else its own picks."""
+    first = [a for a in audits[0].views if a.kept]
+    picked = random.Random(seed).sample(first, min(n, len(first)))
+    out = [picked]
+    for other in audits[1:]:
+        by_id = {other.dataset.rows[a.index]["sample_id"]: a for a in other.views}
+        same = [by_id.get(audits[0].dataset.rows[a.index]["sample_id"]) for a in picked]
+        if sum(v is not None for v in same) >= len(picked) / 2:
+            out.append([v for v in same if v is not None])
+        else:
+            own = [a for a in other.views if a.kept]
+            out.append(random.Random(seed).sample(own, min(n, len(own))))
+    return out
+
+
+# --- page pieces ----------------------------------------------------------------------------------------------
+def _columns(audits: Sequence[Audit], cell: Callable[[int, Audit], str]) -> str:
+    """One cell per dataset, side by side when there are two."""
+    cells = []
+    for k, a in enumerate(audits):
+        head = f'<div class="colhead" style="border-color:{COLOURS[k % 2]}">{e(_label(k, a))}</div>' \
+            if len(audits) > 1 else ""
+        cells.append(f'<div class="col">{head}{cell(k, a)}</div>')
+    return f'<div class="cols n{len(audits)}">{"".join(cells)}</div>'
+
+
+def _label(k: int, a: Audit) -> str:
+    return f"{'AB'[k]}: {a.dataset.name} ({a.dataset.annotator})"
+
+
+def _row(*items: str) -> str:
+    """Items side by side, wrapping when the column is narrow (as in a comparison)."""
+    return f'<div class="row">{"".join(items)}</div>'
+
+
+def _img(uri: str | None, alt: str, cls: str = "chart") -> str:
+    return f'<img class="{cls}" alt="{e(alt)}" src="{uri}">' if uri else f'<p class="muted">{e(alt)}: no data</p>'
+
+
+def _table(header: Sequence[str], rows: Sequence[Sequence[Any]], numeric_from: int = 1) -> str:
+    head = "".join(f"<th>{e(h)}</th>" for h in header)
+    body = "".join(
+        "<tr>" + "".join(f'<td class="{"num" if i >= numeric_from else ""}">{e(v)}</td>' for i, v in enumerate(r))
+        + "</tr>" for r in rows)
+    return f"<table><thead><tr>{head}</tr></thead><tbody>{body}</tbody></table>"
+
+
+def _glance_rows(a: Audit) -> list[tuple[str, str, str]]:
+    f = a.figures
+    g = f["grounding"]
+    ground = "no visible column" if g is None else pct(g["kept"]["object_rate"], 2)
+    ground_all = "" if g is None else f"{pct(g['all']['object_rate'], 2)} before filtering"
+    return [
+        ("Steps", num(f["dataset"]["steps"]), f"{f['dataset']['episodes']} episodes, {f['dataset']['scenes']} scenes"),
+        ("Think ratio", pct(f["think"]["ratio"]), f"target {pct(f['think']['target_ratio'], 0)}, "
+                                                 f"{f['think']['think_steps']} CoT steps"),
+        ("Dropped by filters", pct(f["drops"]["rate"]), f"{f['drops']['dropped']} of {f['drops']['annotations']} "
+                                                        "annotations"),
+        ("Expert agreement", pct(f["agreement"]["all"]["rate"]), "decision = expert manoeuvre, all annotations"),
+        ("Ungrounded objects", ground, ground_all or "objects named, not seen nor told"),
+        ("CoT distinct-2", num(f["diversity"]["cot"]["distinct_2"], 3),
+         f"distinct-1 {num(f['diversity']['cot']['distinct_1'], 3)}, "
+         f"distinct-3 {num(f['diversity']['cot']['distinct_3'], 3)}"),
+        ("Repeated CoT", pct(f["repetition"]["cot"]["rate"]), "same reasoning at another step"),
+        ("Repeated summary", pct(f["repetition"]["summary"]["rate"]), "same summary at another step"),
+    ]
+
+
+def _glance(audits: Sequence[Audit]) -> str:
+    if len(audits) == 1:
+        cards = "".join(f'<div class="card"><div class="k">{e(k)}</div><div class="v">{e(v)}</div>'
+                        f'<div class="sub">{e(s)}</div></div>' for k, v, s in _glance_rows(audits[0]))
+        return f'<div class="cards">{cards}</div>'
+    rows = [_glance_rows(a) for a in audits]
+    body = "".join(
+        f"<tr><th>{e(k)}</th>" + "".join(
+            f'<td class="num"><b style="color:{COLOURS[i % 2]}">{e(r[j][1])}</b><br>'
+            f'<span class="sub">{e(r[j][2])}</span></td>' for i, r in enumerate(rows)) + "</tr>"
+        for j, (k, _, _) in enumerate(rows[0]))
+    head = "".join(f'<th style="color:{COLOURS[i % 2]}">{e(_label(i, a))}</th>' for i, a in enumerate(audits))
+    return f'<table class="glance"><thead><tr><th></th>{head}</tr></thead><tbody>{body}</tbody></table>'
+
+
+def _counts_section(audits: Sequence[Audit]) -> str:
+    def tables(_: int, a: Audit) -> str:
+        c = a.figures["counts"]
+        header = ["", "episodes", "steps", "CoT steps", "think ratio"]
+
+        def rows(table: dict[str, dict[str, Any]]) -> list[list[Any]]:
+            return [[k, v["episodes"], f"{v['steps']:,}", v["think_steps"], pct(v["think_ratio"])]
+                    for k, v in table.items()]
+
+        split_rows = [[k, v["episodes"], f"{v['steps']:,}", v["scenes"], pct(v["think_ratio"])]
+                      for k, v in c["splits"].items()]
+        return _row(f"<div><h4>Per task</h4>{_table(['task', *header[1:]], rows(c['tasks']))}"
+                    f"<h4>Per dataset split</h4>"
+                    f"{_table(['split', 'episodes', 'steps', 'scenes', 'think ratio'], split_rows)}</div>",
+                    f"<div><h4>Per task split</h4>{_table(['task / split', *header[1:]], rows(c['task_splits']))}"
+                    "</div>")
+
+    goal_charts = bars([{k: v["episodes"] for k, v in a.figures["counts"]["goal_categories"].items()}
+                        for a in audits], "episodes")
+    think_charts = bars([{k: v["think_ratio"] for k, v in a.figures["counts"]["tasks"].items()} for a in audits],
+                        "share of steps with a kept CoT", percent=True,
+                        reference=audits[0].figures["think"]["target_ratio"], reference_label="target")
+    return (_section("counts", "What is in the dataset", _columns(audits, tables))
+            + _section("think", "Goal categories and think ratio per task", _columns(audits, lambda k, a: _row(
+                f"<div><h4>Episodes per goal category</h4>{_img(goal_charts[k], 'goals')}</div>",
+                f"<div><h4>Steps with a kept CoT, per task</h4>{_img(think_charts[k], 'think ratio')}"
+                f"{_triggers(a)}</div>"))))
+
+
+def _triggers(a: Audit) -> str:
+    items = ", ".join(f"{k.replace('_', ' ')} {v}" for k, v in a.figures["think"]["triggers"].items())
+    return f'<p class="muted">Why CoT steps were chosen (a step may have several reasons): {e(items)}</p>'
+
+
+def _drops_section(audits: Sequence[Audit]) -> str:
+    charts = bars([{f"{d['filter']}: {d['reason']}": d["count"] for d in a.figures["drops"]["by_reason"]}
+                   for a in audits], "dropped annotations")
+
+    def cell(k: int, a: Audit) -> str:
+        d = a.figures["drops"]
+        funnel = (f'<p class="funnel"><b>{d["annotations"]:,}</b> annotated &rarr; <b>{d["dropped"]:,}</b> dropped '
+                  f'({pct(d["rate"])}) &rarr; <b>{d["annotations"] - d["dropped"]:,}</b> kept as CoT targets.<br>'
+                  f'<span class="muted">Filters in order: {e(", ".join(a.figures["dataset"]["filters"]) or "none")}; '
+                  f'an annotation is dropped by the first filter that rejects it.</span></p>')
+        if not d["dropped"]:
+            return funnel + '<p class="ok">No annotation was dropped.</p>'
+        agree = "" if d["shards_agree"] else \
+            '<p class="warn">The ledger and the shards disagree on the drop reasons: run navdata verify.</p>'
+        rows = [[x["filter"], x["reason"], x["count"], pct(x["count"] / d["annotations"])] for x in d["by_reason"]]
+        examples: dict[tuple[str, str], AnnotationView] = {}
+        for v in a.views:
+            if not v.kept:
+                examples.setdefault((v.filter, v.reason), v)
+        shown = "".join(
+            f'<div class="drop"><span class="tag bad">{e(v.filter)}: {e(v.reason)}</span> '
+            f'<span class="muted">score {e(num(v.score, 1))}{" · " + e(v.detail) if v.detail else ""} · sample '
+            f'{e(a.dataset.rows[v.index]["sample_id"])}</span><div class="text small">{e(v.think or v.raw)}</div></div>'
+            for v in examples.values())
+        return (funnel + agree + _row(_img(charts[k], "drops"), _table(["filter", "reason", "dropped",
+                                                                          "of annotated"], rows, 2))
+                + f"<h4>One dropped annotation per reason</h4>{shown}")
+
+    return _section("drops", "Where the filters bit", _columns(audits, cell))
+
+
+def _agreement_cell(_: int, a: Audit) -> str:
+    rows = [[name, x["annotations"], x["agree"], x["decision_missing"], pct(x["rate"])]
+            for name, x in (("all annotations", a.figures["agreement"]["all"]),
+                            ("kept (CoT targets)", a.figures["agreement"]["kept"]))]
+    return (_table(["", "annotations", "agree", "no decision", "rate"], rows)
+            + '<p class="muted">The decision on the reasoning\'s "Decision:" line against the expert trajectory\'s '
+              "next manoeuvre.</p>")
+
+
+def _text_section(audits: Sequence[Audit]) -> str:
+    cot = histograms([a.values["cot_chars"] for a in audits], "reasoning length (characters)")
+    summary = histograms([a.values["summary_chars"] for a in audits], "summary length (characters)")
+
+    def lengths(k: int, a: Audit) -> str:
+        rows = [[name, s.get("count", 0), num(s.get("mean"), 1), num(s.get("median")), num(s.get("p5")),
+                 num(s.get("p95")), num(s.get("min")), num(s.get("max"))]
+                for name, s in (("reasoning, characters", a.figures["lengths"]["cot_chars"]),
+                                ("reasoning, words", a.figures["lengths"]["cot_words"]),
+                                ("summary, characters", a.figures["lengths"]["summary_chars"]))]
+        return (_row(_img(cot[k], "reasoning lengths"), _img(summary[k], "summary lengths"))
+                + _table(["", "n", "mean", "median", "p5", "p95", "min", "max"], rows))
+
+    def diversity(_: int, a: Audit) -> str:
+        d, r = a.figures["diversity"], a.figures["repetition"]
+        rows = [[name, f"{d[key]['tokens']:,}", num(d[key]["distinct_1"], 4), num(d[key]["distinct_2"], 4),
+                 num(d[key]["distinct_3"], 4), f"{r[key]['distinct']:,} / {r[key]['texts']:,}", pct(r[key]["rate"])]
+                for name, key in (("reasoning", "cot"), ("summary", "summary"))]
+        top = "".join(f'<li><span class="count">&times;{n}</span> {e(text)}</li>' for text, n in r["cot"]["top"])
+        top_html = f"<h4>Most reused reasoning</h4><ol class=reused>{top}</ol>" if top else \
+            '<p class="ok">No reasoning text is used twice.</p>'
+        return (_table(["", "tokens", "distinct-1", "distinct-2", "distinct-3", "distinct texts", "repeated"], rows)
+                + '<p class="muted">Distinct-n: distinct word n-grams over all n-grams of the kept texts '
+                  "(it falls as a corpus grows, so compare datasets of similar size). Repeated: share of texts "
+                  "whose lower-cased, whitespace-collapsed form occurs at another step too.</p>" + top_html)
+
+    def grounding(_: int, a: Audit) -> str:
+        g = a.figures["grounding"]
+        if g is None:
+            return ('<p class="warn">The shards have no <code>visible</code> column (built before it existed); '
+                    "rebuild to audit grounding.</p>")
+        rows = [[name, x["annotations"], x["objects_named"], x["ungrounded"], pct(x["object_rate"], 2),
+                 f'{x["annotations_with_ungrounded"]} ({pct(x["annotation_rate"], 1)})']
+                for name, x in (("all annotated", g["all"]), ("kept", g["kept"]))]
+        worst = ", ".join(f"{c.replace('_', ' ')} {n}" for c, n in g["all"]["categories"].items())
+        return (_table(["", "annotations", "objects named", "ungrounded", "rate", "annotations with one"], rows)
+                + (f'<p class="muted">Named without being seen or told: {e(worst)}</p>' if worst else "")
+                + '<p class="muted">An object named in the reasoning or summary is grounded when its category was in '
+                  "view at this step or earlier in the episode, or is named in the instruction, goal or memory.</p>")
+
+    return (_section("agreement", "Expert agreement", _columns(audits, _agreement_cell))
+            + _section("lengths", "Reasoning and summary lengths", _columns(audits, lengths))
+            + _section("diversity", "Diversity and reuse", _columns(audits, diversity))
+            + _section("grounding", "Objects named that were not visible or remembered", _columns(audits, grounding)))
+
+
+def _ratings_section(ratings: dict[str, Any] | None) -> str:
+    if ratings is None:
+        return ""
+    c = ratings["confusion"]
+    matrix = _table(["rater \\ filters", "kept", "dropped"],
+                    [["good", c["good"]["kept"], c["good"]["dropped"]], ["bad", c["bad"]["kept"], c["bad"]["dropped"]]])
+    reasons = _table(["dropped by", "raters: good", "raters: bad"],
+                     [[k, v["good"], v["bad"]] for k, v in ratings["dropped_by_reason"].items()]) \
+        if ratings["dropped_by_reason"] else ""
+    raters = ", ".join(f"{k} ({v})" for k, v in ratings["raters"].items())
+    kappa = "n/a" if ratings["kappa"] is None else f"{ratings['kappa']:.2f}"
+    body = (f'<div class="cards"><div class="card"><div class="k">Raters agree with the filters</div>'
+            f'<div class="v">{pct(ratings["agreement"])}</div><div class="sub">good = kept, bad = dropped; '
+            f'Cohen\'s kappa {e(kappa)}</div></div><div class="card"><div class="k">Rated</div>'
+            f'<div class="v">{ratings["rated"]}</div><div class="sub">{ratings["unrated"]} lines left unrated</div>'
+            f'</div></div><p class="muted">Raters: {e(raters)}</p>{matrix}{reasons}')
+    return _section("ratings", "Human ratings against the filters", body)
+
+
+def _frames_html(a: Audit, view: AnnotationView, frames: int) -> str:
+    ds = a.dataset
+    history = ds.history(view.index, frames)
+    tiles = []
+    goal = ds.goal_image(ds.rows[view.index]["episode_id"])
+    if goal is not None:
+        tiles.append(f'<figure class="frame goal"><img alt="goal image" src="{data_uri("image/jpeg", goal)}">'
+                     "<figcaption>goal image</figcaption></figure>")
+    for i in history:
+        now = i == view.index
+        uri = data_uri("image/jpeg", ds.image_bytes(i))
+        tiles.append(f'<figure class="frame{" now" if now else ""}"><img alt="step {ds.rows[i]["step"]}" '
+                     f'src="{uri}"><figcaption>{"now" if now else "step " + str(ds.rows[i]["step"])}</figcaption>'
+                     "</figure>")
+    return f'<div class="frames">{"".join(tiles)}</div>'
+
+
+def _sample_card(a: Audit, view: AnnotationView, frames: int) -> str:
+    ds = a.dataset
+    row = ds.rows[view.index]
+    episode = ds.episodes[row["episode_id"]]
+    indices = ds.episode_rows(view.index)
+    preset = CAMERA_PRESETS.get(episode["camera"])
+    map_uri = step_map(episode["scene_seed"], ds.scenes, [ds.rows[i]["pose"] for i in indices], row["pose"],
+                       row["trajectory"], episode["goal_category"], preset.hfov_deg if preset else 79.0)
+    task = row["task"] + (f" / {row['task_split']}" if row["task_split"] else "")
+    status = '<span class="tag good">kept</span>' if view.kept else \
+        f'<span class="tag bad">dropped by {e(view.filter)}: {e(view.reason)}</span>'
+    agrees = view.decision == row["expert_manoeuvre"]
+    decision = (f'<span class="tag {"good" if agrees else "bad"}">decision {e(view.decision or "missing")} / '
+                f'expert {e(row["expert_manoeuvre"])}</span>')
+    visible = ", ".join(v.replace("_", " ") for v in row.get("visible") or []) or "nothing"
+    triggers = ", ".join(t.replace("_", " ") for t in row["think_triggers"]) or "—"
+    memory = row["memory"] or "(empty: nothing summarised earlier in the episode)"
+    return f"""<article class="sample">
+  <header><b>{e(task)}</b> · step {row["step"]} of {len(indices) - 1} · {e(row["episode_id"])} {status} {decision}
+  <div class="instr">“{e(row["instruction"])}”</div>
+  <div class="muted">why think here: {e(triggers)} · in view: {e(visible)} · sample {e(row["sample_id"])}</div></header>
+  <div class="visual">{_frames_html(a, view, frames)}
+    <figure class="map"><img alt="top-down map" src="{map_uri}"><figcaption>blue: the episode's expert path ·
+    badge 1: the robot now · orange: this step's trajectory label · magenta: goal-category objects</figcaption>
+    </figure></div>
+  <div class="texts"><h5>Reasoning</h5><div class="text">{e(view.think or view.raw)}</div>
+  <h5>Summary</h5><div class="text">{e(view.summary)}</div>
+  <h5>Memory before this step</h5><div class="text mem">{e(memory)}</div></div>
+</article>"""
+
+
+def _samples_section(audits: Sequence[Audit], samples: Sequence[Sequence[AnnotationView]], frames: int) -> str:
+    body = _columns(audits, lambda k, a: "".join(_sample_card(a, v, frames) for v in samples[k])
+                    or '<p class="muted">No kept annotations to show.</p>')
+    return _section("samples", f"A sample of annotated steps (last {frames} frames each)", body)
+
+
+def _section(anchor: str, title: str, body: str) -> str:
+    return f'<section id="{anchor}"><h2>{e(title)}</h2>{body}</section>'
+
+
+CSS = """
+:root{--ink:#111827;--muted:#6b7280;--line:#e5e7eb;--bg:#f8fafc;--good:#15803d;--bad:#b91c1c}
+*{box-sizing:border-box}body{margin:0;font:14px/1.45 system-ui,-apple-system,"Segoe UI",Roboto,sans-serif;
+color:var(--ink);background:var(--bg)}main{max-width:1240px;margin:0 auto;padding:20px 24px 60px}
+h1{font-size:24px;margin:0 0 4px}h2{font-size:18px;margin:0 0 12px;padding-bottom:6px;border-bottom:1px solid
+var(--line)}h4{margin:14px 0 6px;font-size:13px;color:#374151}h5{margin:8px 0 2px;font-size:12px;color:#374151;
+text-transform:uppercase;letter-spacing:.04em}section{background:#fff;border:1px solid var(--line);border-radius:10px;
+padding:16px 18px;margin:16px 0}.muted,.sub{color:var(--muted);font-size:12px}.meta{color:var(--muted)}
+nav a{margin-right:12px;color:#2563eb;text-decoration:none;font-size:13px}
+.cards{display:grid;grid-template-columns:repeat(4,1fr);gap:10px}.card{border:1px solid var(--line);
+border-radius:8px;padding:10px 12px;background:#fff}.card .k{font-size:12px;color:var(--muted)}.card .v{font-size:24px;
+font-weight:650;margin:2px 0}.cols{display:grid;gap:18px}.cols.n2{grid-template-columns:1fr 1fr}
+.col{min-width:0;overflow-x:auto}.colhead{font-weight:600;border-left:4px solid;padding-left:8px;margin-bottom:8px}
+table{border-collapse:collapse;margin:6px 0 10px;font-size:13px}th,td{padding:3px 10px;border-bottom:1px solid
+var(--line);text-align:left}td.num{text-align:right;font-variant-numeric:tabular-nums}table.glance td{min-width:220px}
+img.chart{max-width:100%;display:block;margin:4px 0}
+.row{display:flex;flex-wrap:wrap;gap:8px 36px;align-items:flex-start}.row>div{max-width:560px}
+.ok{color:var(--good)}.warn{color:var(--bad)}
+.tag{display:inline-block;font-size:11px;padding:1px 7px;border-radius:9px;margin-left:4px;white-space:nowrap}
+.tag.good{background:#dcfce7;color:var(--good)}.tag.bad{background:#fee2e2;color:var(--bad)}
+.text{white-space:pre-wrap;overflow-wrap:anywhere;background:#f9fafb;border:1px solid var(--line);border-radius:6px;
+padding:6px 9px;font-size:13px}.text.small{font-size:12px}.text.mem{color:#374151;font-size:12px}.drop{margin:6px 0}
+ol.reused{padding-left:20px;font-size:12px}ol.reused .count{font-weight:600;color:var(--bad)}
+.sample{border:1px solid var(--line);border-radius:8px;padding:12px;margin:0 0 14px}.instr{font-size:15px;margin:4px 0}
+.visual{display:flex;flex-wrap:wrap;gap:12px;align-items:flex-start;margin:8px 0}.frames{display:flex;flex-wrap:wrap;
+gap:6px;max-width:690px}figure{margin:0}.frame img{width:128px;height:128px;display:block;border-radius:4px;
+border:2px solid transparent}.frame.now img{border-color:#2563eb}
+.frame.goal img{border-color:#ec4899}.frame figcaption,.map figcaption{font-size:11px;
+color:var(--muted);text-align:center}.map img{max-width:440px;width:100%;display:block;border-radius:4px}
+.map{max-width:440px}.funnel{font-size:14px}code{background:#f3f4f6;padding:0 4px;border-radius:3px}
+"""
+
+
+def render(audits: Sequence[Audit], samples: Sequence[Sequence[AnnotationView]], frames: int,
+           ratings: dict[str, Any] | None = None) -> str:
+    """The whole page for one dataset, or two side by side."""
+    names = " vs ".join(a.dataset.name for a in audits)
+    meta = "".join(
+        f'<div class="meta"><b style="color:{COLOURS[k % 2]}">{"AB"[k] + ": " if len(audits) > 1 else ""}</b>'
+        f"{e(a.dataset.root)} · annotator {e(a.dataset.annotator)} · content hash "
+        f"{e(a.figures['dataset']['content_hash'][:16])}</div>"
+        for k, a in enumerate(audits))
+    figures = {"datasets": [a.figures for a in audits], "ratings": ratings}
+    payload = json.dumps(figures, sort_keys=True, default=str)
+    payload = payload.replace("&", "\\u0026").replace("<", "\\u003c").replace(">", "\\u003e")
+    links = " ".join(f'<a href="#{k}">{e(t)}</a>' for k, t in (
+        ("counts", "counts"), ("think", "goals & think ratio"), ("drops", "drops"), ("agreement", "agreement"),
+        ("lengths", "lengths"), ("diversity", "diversity"), ("grounding", "grounding"),
+        *((("ratings", "ratings"),) if ratings else ()), ("samples", "samples")))
+    return f"""<!doctype html>
+<html lang="en"><head><meta charset="utf-8">
+<meta http-equiv="Content-Security-Policy" content="{CSP}">
+<meta name="viewport" content="width=device-width,initial-scale=1">
+<title>navdata audit: {e(names)}</title><style>{CSS}</style></head>
+<body><main>
+<h1>Annotation audit: {e(names)}</h1>{meta}<nav>{links}</nav>
+{_section("glance", "At a glance", _glance(audits))}
+{_ratings_section(ratings)}
+{_counts_section(audits)}
+{_drops_section(audits)}
+{_text_section(audits)}
+{_samples_section(audits, samples, frames)}
+<script type="application/json" id="{FIGURES_ID}">{payload}</script>
+</main></body></html>
+"""
