@@ -25,24 +25,40 @@ from annotators.records import (
 from sim.records import VisibleInstance
 
 _GOAL_INTROS = {
-    "track": ("I am following {goal}.", "My job is to keep up with {goal}.", "I keep tracking {goal}."),
-    "search": ("I am looking for {goal}.", "My task is to reach {goal}.", "I need to find {goal}."),
+    "track": ("I am following {goal}.", "My job is to keep up with {goal}.", "I keep tracking {goal}.",
+              "The person I must follow is {goal}.", "I have to stay behind {goal}."),
+    "search": ("I am looking for {goal}.", "My task is to reach {goal}.", "I need to find {goal}.",
+               "The instruction asks me to get to {goal}.", "I am searching this home for {goal}."),
 }
-_ROOM_LINES = ("I am in the {room}.", "This looks like the {room}.", "Right now I am inside the {room}.")
-_SEE_LINES = ("I can see {things}.", "In view there is {things}.", "The frame shows {things}.")
-_EMPTY_VIEW = ("Nothing notable is in view.", "I see only walls and floor here.")
-_MEMORY_LINES = ("Earlier I passed {things}.", "I remember seeing {things} before.")
-_GOAL_SEEN = ("The {what} is in view about {d:.1f} m away.", "I can see the {what} roughly {d:.1f} m from me.")
-_GOAL_UNSEEN = ("The goal is not in sight yet.", "I have not spotted the goal in this view.")
-_TARGET_LOST = ("The target is out of view, so I head to where it was going.",)
-_DOORWAY = ("I am passing through a doorway.", "I am standing in a doorway between rooms.")
-_BRANCH = ("This room has {n} exits, so I must pick the right one.", "There are {n} ways out of this room.")
-_DISTRACTOR = ("Another person is only {d:.1f} m away; I must not confuse them with the target.",)
+_ROOM_LINES = ("I am in the {room}.", "This looks like the {room}.", "Right now I am inside the {room}.",
+               "The room around me is the {room}.", "Judging by the furniture, this is the {room}.")
+_SEE_LINES = ("I can see {things}.", "In view there is {things}.", "The frame shows {things}.",
+              "Looking around, I notice {things}.", "My current view contains {things}.")
+_EMPTY_VIEW = ("Nothing notable is in view.", "I see only walls and floor here.",
+               "There is no furniture in this view.", "The view is empty apart from the walls.")
+_MEMORY_LINES = ("Earlier I passed {things}.", "I remember seeing {things} before.",
+                 "On the way here I saw {things}.", "My memory holds {things} from earlier views.")
+_GOAL_SEEN = ("The {what} is in view about {d:.1f} m away.", "I can see the {what} roughly {d:.1f} m from me.",
+              "The {what} is visible, around {d:.1f} m ahead of me.", "I have the {what} in sight at {d:.1f} m.")
+_GOAL_UNSEEN = ("The goal is not in sight yet.", "I have not spotted the goal in this view.",
+                "No sign of the goal here so far.", "The goal is still out of sight.")
+_TARGET_LOST = ("The target is out of view, so I head to where it was going.",
+                "I lost sight of the target for now, so I keep to the way it went.")
+_DOORWAY = ("I am passing through a doorway.", "I am standing in a doorway between rooms.",
+            "I am at the threshold between two rooms.")
+_BRANCH = ("This room has {n} exits, so I must pick the right one.", "There are {n} ways out of this room.",
+           "With {n} doorways here, the choice of exit matters.")
+_DISTRACTOR = ("Another person is only {d:.1f} m away; I must not confuse them with the target.",
+               "Someone who looks similar is {d:.1f} m away, so I keep my eyes on the right person.")
 _REASONS = {
-    FORWARD: ("The way ahead is open, so I keep going straight.", "Moving forward brings me closer."),
-    TURN_LEFT: ("The route continues to my left.", "I need to swing left to follow the path."),
-    "turn right": ("The route continues to my right.", "I need to swing right to follow the path."),
-    STOP: ("I am close enough, so I stop here.", "I have arrived, so I stop."),
+    FORWARD: ("The way ahead is open, so I keep going straight.", "Moving forward brings me closer.",
+              "The path continues straight ahead.", "Nothing blocks me, so I advance."),
+    TURN_LEFT: ("The route continues to my left.", "I need to swing left to follow the path.",
+                "The way on bends to the left.", "I should turn left to line up with the route."),
+    "turn right": ("The route continues to my right.", "I need to swing right to follow the path.",
+                   "The way on bends to the right.", "I should turn right to line up with the route."),
+    STOP: ("I am close enough, so I stop here.", "I have arrived, so I stop.",
+           "This is the spot; I stop.", "I am where I need to be, so I stop."),
 }
 
 
@@ -87,7 +103,7 @@ class PrivilegedOptions:
 @register_annotator("privileged")
 class PrivilegedAnnotator:
     Options = PrivilegedOptions
-    VERSION = "1.1.0"
+    VERSION = "1.2.0"
 
     error_budget = None  # it cannot fail
 

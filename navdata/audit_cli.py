@@ -10,21 +10,8 @@ import argparse
 from pathlib import Path
 
 from navdata.audit import Audit, AuditError, audit, load_dataset, num, pct
+from navdata.cli_args import int_within
 from navdata.fsutil import write_text_atomic
-
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError("must be >= 1")
-    return value
-
-
-def _non_negative(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError("must be >= 0")
-    return value
 
 
 def _out_path(text: str, suffixes: tuple[str, ...], what: str) -> Path:
@@ -97,14 +84,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "back into the report.")
     parser.add_argument("dir", help="a build's output directory")
     parser.add_argument("--out", required=True, help="report .html to write (or the .jsonl for --export-sample)")
-    parser.add_argument("--sample", type=_non_negative, default=8, metavar="N",
+    parser.add_argument("--sample", type=int_within(0), default=8, metavar="N",
                         help="annotated steps shown in the report (default 8)")
-    parser.add_argument("--seed", type=_non_negative, default=0, help="seed for picking samples (default 0)")
-    parser.add_argument("--frames", type=_positive, default=4, metavar="K",
+    parser.add_argument("--seed", type=int_within(0), default=0, help="seed for picking samples (default 0)")
+    parser.add_argument("--frames", type=int_within(1), default=4, metavar="K",
                         help="frames shown per sampled step, the current one last (default 4)")
     parser.add_argument("--compare", metavar="OTHER_DIR", default=None,
                         help="a second build shown side by side (e.g. another annotator on the same recipe)")
-    parser.add_argument("--export-sample", type=_positive, default=None, metavar="N",
+    parser.add_argument("--export-sample", type=int_within(1), default=None, metavar="N",
                         help="write N annotations (half of them dropped ones where possible) for human raters")
     parser.add_argument("--import-ratings", metavar="FILE", default=None,
                         help="raters' JSONL (an exported sample with verdicts filled in), added to the report")

@@ -345,6 +345,11 @@ def _human_bytes(n: float) -> str:
     return f"{n:.1f} GiB"
 
 
+def _workers_note(workers: int | None) -> str:
+    """None when nothing ran in this invocation (every unit was already done)."""
+    return f" ({workers} workers)" if workers else " (no units run)"
+
+
 def summary_table(manifest: dict[str, Any]) -> str:
     data = manifest["dataset"]
     files = manifest["files"]
@@ -358,7 +363,7 @@ def summary_table(manifest: dict[str, Any]) -> str:
         ("drops", ", ".join(f"{r} {n}" for r, n in data["drops"].items()) or "none"),
         ("shards", f"{len(files['data'])} step + {len(files['episodes'])} episode files"),
         ("size", _human_bytes(size)),
-        ("time", f"{manifest['timings']['build_seconds']:.1f} s ({manifest['timings']['workers']} workers)"),
+        ("time", f"{manifest['timings']['build_seconds']:.1f} s" + _workers_note(manifest["timings"]["workers"])),
         ("content hash", manifest["content_hash"][:16]),
     ]
     width = max(len(k) for k, _ in rows)

@@ -13,28 +13,10 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-USER_ERROR = 2
+from navdata.cli_args import USER_ERROR, int_within
 
+_positive, _seed, _resolution = int_within(1), int_within(0), int_within(16, 2048)
 
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError("must be >= 1")
-    return value
-
-
-def _resolution(text: str) -> int:
-    value = int(text)
-    if not 16 <= value <= 2048:
-        raise argparse.ArgumentTypeError("must be within 16..2048 pixels")
-    return value
-
-
-def _seed(text: str) -> int:
-    value = int(text)
-    if value < 0:
-        raise argparse.ArgumentTypeError("must be >= 0")
-    return value
 
 
 def _rooms(text: str) -> tuple[int, int]:

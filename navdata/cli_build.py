@@ -11,28 +11,15 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
-import sys
 from pathlib import Path
 
 from annotators import AnnotatorUnavailable, ErrorBudgetExceeded
 from navdata.build import BuildFailed, BuildRefused, build, summary_table
+from navdata.cli_args import ANNOTATION_FAILED, BUILD_FAILED, VERIFY_FAILED, int_within
+from navdata.cli_args import fail as _fail
 from navdata.executors import EXECUTORS, ExecutorUnavailable, make_executor
 from navdata.manifest import VerifyError, verify
 from navdata.recipe import RecipeError, load_recipe
-
-USER_ERROR, VERIFY_FAILED, ANNOTATION_FAILED, BUILD_FAILED = 2, 1, 3, 4
-
-
-def _fail(message: str, code: int = USER_ERROR) -> int:
-    print(message, file=sys.stderr)
-    return code
-
-
-def _positive(text: str) -> int:
-    value = int(text)
-    if value < 1:
-        raise argparse.ArgumentTypeError("must be >= 1")
-    return value
 
 
 def run_build(args: argparse.Namespace) -> int:
@@ -86,11 +73,11 @@ def register(subparsers: argparse._SubParsersAction) -> None:
     build_parser.add_argument("--out", required=True, help="output directory (everything is written inside it)")
     build_parser.add_argument("--executor", choices=EXECUTORS, default="local",
                               help="local: worker processes on this machine (default); ray: tasks on a Ray cluster")
-    build_parser.add_argument("--workers", type=_positive, default=None,
+    build_parser.add_argument("--workers", type=int_within(1), default=None,
                               help="work units run in parallel (default: 1 for local, every CPU of the Ray cluster)")
     build_parser.add_argument("--ray-address", default=None, metavar="auto|HOST:PORT",
                               help="join this Ray cluster (default: RAY_ADDRESS, else start a local one for the build)")
-    build_parser.add_argument("--limit-episodes", type=_positive, default=None, metavar="N",
+    build_parser.add_argument("--limit-episodes", type=int_within(1), default=None, metavar="N",
                               help="build at most N episodes, spread over the recipe's units (changes the hash)")
     build_parser.add_argument("--overwrite", action="store_true",
                               help="replace a build of a different recipe in --out")

@@ -7,39 +7,10 @@ annotator that cannot work) print one line on stderr and exit with code 2; nothi
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
-USER_ERROR, ANNOTATION_FAILED = 2, 3
-
-
-def _fail(message: str, code: int = USER_ERROR) -> int:
-    print(message, file=sys.stderr)
-    return code
-
-
-def _positive_float(text: str) -> float:
-    value = float(text)
-    if not value > 0:
-        raise argparse.ArgumentTypeError("must be > 0")
-    return value
-
-
-def _ratio(text: str) -> float:
-    value = float(text)
-    if not 0 <= value <= 1:
-        raise argparse.ArgumentTypeError("must be in [0, 1]")
-    return value
-
-
-def _int_at_least(low: int):
-    def parse(text: str) -> int:
-        value = int(text)
-        if value < low:
-            raise argparse.ArgumentTypeError(f"must be >= {low}")
-        return value
-
-    return parse
+from navdata.cli_args import ANNOTATION_FAILED, int_within, positive_float, ratio
+from navdata.cli_args import fail as _fail
 
 
 def run_mix(args: argparse.Namespace) -> int:
@@ -119,14 +90,14 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                help="filter to apply, repeatable (default: format, think_length, summary_length, "
                                "expert_agreement)")
     ingest_parser.add_argument("--name", default="rosbag-ingest", help="dataset name")
-    ingest_parser.add_argument("--seed", type=_int_at_least(0), default=0)
-    ingest_parser.add_argument("--step-spacing", type=_positive_float, default=0.25, metavar="M",
+    ingest_parser.add_argument("--seed", type=int_within(0), default=0)
+    ingest_parser.add_argument("--step-spacing", type=positive_float, default=0.25, metavar="M",
                                help="metres driven between steps (default 0.25)")
-    ingest_parser.add_argument("--turn-step-deg", type=_positive_float, default=30.0, metavar="DEG",
+    ingest_parser.add_argument("--turn-step-deg", type=positive_float, default=30.0, metavar="DEG",
                                help="degrees turned between steps (default 30)")
-    ingest_parser.add_argument("--horizon", type=_int_at_least(1), default=8, help="waypoints per label")
-    ingest_parser.add_argument("--target-ratio", type=_ratio, default=0.16, help="share of think steps")
-    ingest_parser.add_argument("--max-side", type=_int_at_least(16), default=640, help="shrink larger frames")
+    ingest_parser.add_argument("--horizon", type=int_within(1), default=8, help="waypoints per label")
+    ingest_parser.add_argument("--target-ratio", type=ratio, default=0.16, help="share of think steps")
+    ingest_parser.add_argument("--max-side", type=int_within(16), default=640, help="shrink larger frames")
     ingest_parser.add_argument("--overwrite", action="store_true", help="replace an earlier ingestion in --out")
     ingest_parser.add_argument("--quiet", action="store_true", help="no progress bars")
     ingest_parser.set_defaults(handler=run_ingest)

@@ -23,6 +23,7 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 import pytest
+from test_build import TINY
 
 from annotators.records import named_categories
 from navdata.audit import audit, distinct_n, load_dataset, repetition
@@ -31,19 +32,12 @@ from navdata.cli import main
 from navdata.recipe import parse_recipe
 from sim.layout import SceneConfig, generate_layout
 
-RECIPE = {
+RECIPE = TINY | {
     "name": "audit-tiny",
-    "seed": 11,
-    "scenes": {"count": 3, "seed": 5, "min_rooms": 3, "max_rooms": 4},
-    "episodes_per_scene": 4,
-    "tasks": {"objectnav": {"share": 1}, "ovon": {"share": 1}, "imagenav": {"share": 1}, "track": {"share": 1}},
-    "camera": {"width": 64, "height": 64},
-    "annotator": "privileged",
+    # tight length bounds so this build really drops annotations
     "filters": ["format", {"name": "think_length", "options": {"min_chars": 60, "max_chars": 430}},
                 {"name": "summary_length", "options": {"min_chars": 95}}, "grounding", "goal_consistency",
                 "expert_agreement"],
-    "splits": {"train": 0.34, "val": 0.33, "test": 0.33},
-    "shards": {"max_rows": 60, "row_group_rows": 16},
     "work": {"episodes_per_unit": 2, "annotation_batch": 2},
 }
 SCRIPT = "<script>alert(1)</script>"

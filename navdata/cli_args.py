@@ -1,0 +1,44 @@
+"""Argument types and the one-line failure shared by every `navdata` subcommand."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from collections.abc import Callable
+
+# exit codes: 1 a verify mismatch, 2 a user error, 3 annotator failures past the error budget, 4 a failed unit
+VERIFY_FAILED, USER_ERROR, ANNOTATION_FAILED, BUILD_FAILED = 1, 2, 3, 4
+
+
+def fail(message: str, code: int = USER_ERROR) -> int:
+    """Print one line on stderr and return the exit code: a user sees what went wrong, not a traceback."""
+    print(message, file=sys.stderr)
+    return code
+
+
+def int_within(low: int, high: int | None = None) -> Callable[[str], int]:
+    """An argparse type for an integer in [low, high]."""
+
+    def parse(text: str) -> int:
+        value = int(text)
+        if value < low:
+            raise argparse.ArgumentTypeError(f"must be >= {low}")
+        if high is not None and value > high:
+            raise argparse.ArgumentTypeError(f"must be within {low}..{high}")
+        return value
+
+    return parse
+
+
+def positive_float(text: str) -> float:
+    value = float(text)
+    if not value > 0:
+        raise argparse.ArgumentTypeError("must be > 0")
+    return value
+
+
+def ratio(text: str) -> float:
+    value = float(text)
+    if not 0 <= value <= 1:
+        raise argparse.ArgumentTypeError("must be in [0, 1]")
+    return value
