@@ -22,6 +22,7 @@ from sim.metrics import (
     goal_metrics,
 )
 from sim.nmpc import NMPCConfig, TrajectoryExecutor, UnicycleNMPC
+from sim.planning import resample
 from sim.records import TASKS, Pose
 from sim.rollout import (
     RolloutConfig,
@@ -34,6 +35,7 @@ from sim.rollout import (
 from sim.tasks import FOLLOW_GAP, EpisodeSpec, EpisodeUnavailable
 
 EPISODES_PER_SCENE = 4
+OFF_ROUTE = 0.25  # metres from the target's route beyond which the tracking expert replans a way back
 EVAL_SCENE_BASE = 900_000  # evaluation apartments; keep build recipes' scene seeds below this
 
 
@@ -117,7 +119,22 @@ class ExpertPolicy:
             tx = np.interp(spec.follow_offset + now[3] + v_target * i * self.cfg.step_dt, s_route, route[:, 0])
             ty = np.interp(spec.follow_offset + now[3] + v_target * i * self.cfg.step_dt, s_route, route[:, 1])
             waypoints.append((x, y, math.atan2(ty - y, tx - x)))
+        if math.hypot(route[j, 0] - pose.x, route[j, 1] - pose.y) > OFF_ROUTE:
+            waypoints = self._rejoin(pose, waypoints)
         return Action(to_robot_frame(pose, np.array(waypoints)))
+
+
+    def _rejoin(self, pose: Pose, waypoints: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
+        """Off the route (pushed aside by a blocked move): drive a grid path back to the first route waypoint
+        instead of a straight line that may cut a wall corner."""
+        scene: Scene = self.state["scene"]
+        goal = np.array([scene.grid.cell(waypoints[0][0], waypoints[0][1])])
+        raw = scene.grid.path(scene.grid.field(goal, expert=True), *_on_grid(scene, pose).as_tuple()[:2])
+        if len(raw) < 2:
+            return waypoints
+        detour = resample(raw, self.cfg.track_speed * self.cfg.step_dt)[1:]
+        joined = [(float(x), float(y), waypoints[0][2]) for x, y in detour] + waypoints[1:]
+        return joined[: self.cfg.horizon]
 
 
 class RandomPolicy:
@@ -152,6 +169,14 @@ POLICIES: dict[str, Callable[[RolloutConfig, int], Policy]] = {
     "expert": lambda cfg, seed: ExpertPolicy(cfg),
     "random": lambda cfg, seed: RandomPolicy(cfg, seed),
 }
+
+
+def _pushes_in(scene: Scene, here: Pose, there: Pose) -> bool:
+    """True when moving from `here` to `there` touches an obstacle and gets no farther from it; moving away
+    from an obstacle the robot already touches is allowed, or it could never get free."""
+    grid = scene.grid
+    return grid.collides(there.x, there.y) and grid.clearance[grid.cell(there.x, there.y)] <= grid.clearance[
+        grid.cell(here.x, here.y)]
 
 
 def _on_grid(scene: Scene, pose: Pose) -> Pose:
@@ -203,15 +228,23 @@ class Evaluator:
         return ex
 
     def _drive(self, scene: Scene, executor: TrajectoryExecutor, pose: Pose, action: Action) -> tuple[Pose, float, int]:
-        """Execute one step of the plan; a move into an obstacle is blocked (the robot stays put)."""
+        """Execute one step of the plan. A move that would push the robot into an obstacle is blocked; as in
+        habitat, the robot slides along the obstacle instead when one axis of the move is free."""
         traj = np.asarray(action.trajectory, dtype=float)
         if traj.ndim != 2 or traj.shape[1] != 3 or not np.isfinite(traj).all():
             return pose, 0.0, 0
         length, blocked = 0.0, 0
         for nxt in executor.execute(pose, traj, self.cfg.step_dt, self.cfg.step_dt):
-            if scene.grid.collides(nxt.x, nxt.y):
+            if _pushes_in(scene, pose, nxt):
                 blocked = 1
                 executor.nmpc.reset()
+                slides = [Pose(nxt.x, pose.y, nxt.yaw), Pose(pose.x, nxt.y, nxt.yaw)]
+                free = [p for p in slides if not _pushes_in(scene, pose, p)]
+                nxt = max(free, key=lambda p: math.hypot(p.x - pose.x, p.y - pose.y), default=None)
+                if nxt is None:
+                    break
+                length += math.hypot(nxt.x - pose.x, nxt.y - pose.y)
+                pose = nxt
                 break
             length += math.hypot(nxt.x - pose.x, nxt.y - pose.y)
             pose = nxt

@@ -26,6 +26,7 @@ OVON_UNSEEN = ("lamp", "washing_machine", "microwave", "trash_bin")
 MIN_START_DISTANCE = 1.5  # metres; habitat's OVON uses 1-30 m
 MAX_START_DISTANCE = 30.0
 FOLLOW_GAP = 2.0  # the tracking expert keeps this far behind the target, along its path
+ARRIVAL_PAUSE_S = 2.0  # the target stands this long at the end of its route
 
 
 class EpisodeUnavailable(ValueError):
@@ -250,7 +251,9 @@ def _track_spec(task_split, episode_id, rng, grid, reachable, dt, max_steps) -> 
     s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(fine, axis=0), axis=1))])
     k = int(np.searchsorted(s, FOLLOW_GAP))
     robot_xy, target_route = fine[0], fine[k:]
-    target_path = _timed(rng, target_route, dt)[:max_steps]
+    walk = _timed(rng, target_route, dt)
+    # at the end of the route the target stands still for a moment, as people do when they arrive
+    target_path = np.concatenate([walk, np.repeat(walk[-1:], int(round(ARRIVAL_PAUSE_S / dt)), axis=0)])[:max_steps]
     start_yaw = math.atan2(target_route[0, 1] - robot_xy[1], target_route[0, 0] - robot_xy[0])
     start = Pose(round(float(robot_xy[0]), 4), round(float(robot_xy[1]), 4), round(start_yaw, 4))
     steps = len(target_path)
