@@ -234,20 +234,19 @@ class Evaluator:
         if traj.ndim != 2 or traj.shape[1] != 3 or not np.isfinite(traj).all():
             return pose, 0.0, 0
         length, blocked = 0.0, 0
-        for nxt in executor.execute(pose, traj, self.cfg.step_dt, self.cfg.step_dt):
-            if _pushes_in(scene, pose, nxt):
+        nominal = pose  # where the controller believes the robot is; the robot itself may have slid
+        for planned in executor.execute(pose, traj, self.cfg.step_dt, self.cfg.step_dt):
+            dx, dy = planned.x - nominal.x, planned.y - nominal.y
+            nominal = planned
+            move = Pose(pose.x + dx, pose.y + dy, planned.yaw)
+            if _pushes_in(scene, pose, move):
                 blocked = 1
-                executor.nmpc.reset()
-                slides = [Pose(nxt.x, pose.y, nxt.yaw), Pose(pose.x, nxt.y, nxt.yaw)]
-                free = [p for p in slides if not _pushes_in(scene, pose, p)]
-                nxt = max(free, key=lambda p: math.hypot(p.x - pose.x, p.y - pose.y), default=None)
-                if nxt is None:
-                    break
-                length += math.hypot(nxt.x - pose.x, nxt.y - pose.y)
-                pose = nxt
-                break
-            length += math.hypot(nxt.x - pose.x, nxt.y - pose.y)
-            pose = nxt
+                slides = [Pose(pose.x + dx, pose.y, planned.yaw), Pose(pose.x, pose.y + dy, planned.yaw)]
+                free = [m for m in slides if not _pushes_in(scene, pose, m)]
+                stay = Pose(pose.x, pose.y, planned.yaw)  # blocked both ways: turn on the spot
+                move = max(free, key=lambda m: math.hypot(m.x - pose.x, m.y - pose.y), default=stay)
+            length += math.hypot(move.x - pose.x, move.y - pose.y)
+            pose = move
         return pose, length, blocked
 
     def run_episode(self, scene: Scene, spec: EpisodeSpec, policy: Policy) -> EpisodeResult:
