@@ -21,10 +21,10 @@ def int_within(low: int, high: int | None = None) -> Callable[[str], int]:
 
     def parse(text: str) -> int:
         value = int(text)
+        if high is not None and not low <= value <= high:
+            raise argparse.ArgumentTypeError(f"must be within {low}..{high}")
         if value < low:
             raise argparse.ArgumentTypeError(f"must be >= {low}")
-        if high is not None and value > high:
-            raise argparse.ArgumentTypeError(f"must be within {low}..{high}")
         return value
 
     return parse

@@ -29,6 +29,7 @@ from test_build import tiny_recipe, write_tiny_recipe
 from annotators.privileged import PrivilegedAnnotator
 from navdata import cli_build
 from navdata.build import BuildFailed, build
+from navdata.cli_args import USER_ERROR
 from navdata.executors import Executor, ExecutorUnavailable, LocalProcessExecutor, RayExecutor
 from navdata.manifest import verify
 from navdata.plan import WorkUnit
@@ -201,7 +202,7 @@ def test_the_cli_reports_a_failed_unit_in_one_line(
 def test_the_cli_refuses_a_ray_address_without_the_ray_executor(capsys: pytest.CaptureFixture[str]) -> None:
     args = argparse.Namespace(recipe="unused.yaml", out="unused", executor="local", workers=None,
                               ray_address="auto", limit_episodes=None, overwrite=False, quiet=True)
-    assert cli_build.run_build(args) == cli_build.USER_ERROR
+    assert cli_build.run_build(args) == USER_ERROR
     assert capsys.readouterr().err == "--ray-address needs --executor ray\n"
 
 
