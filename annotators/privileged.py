@@ -16,6 +16,7 @@ from annotators.records import (
     FORWARD,
     STOP,
     TURN_LEFT,
+    TURN_RIGHT,
     AnnotationRequest,
     AnnotationResponse,
     AnnotatorIdentity,
@@ -55,7 +56,7 @@ _REASONS = {
               "The path continues straight ahead.", "Nothing blocks me, so I advance."),
     TURN_LEFT: ("The route continues to my left.", "I need to swing left to follow the path.",
                 "The way on bends to the left.", "I should turn left to line up with the route."),
-    "turn right": ("The route continues to my right.", "I need to swing right to follow the path.",
+    TURN_RIGHT: ("The route continues to my right.", "I need to swing right to follow the path.",
                    "The way on bends to the right.", "I should turn right to line up with the route."),
     STOP: ("I am close enough, so I stop here.", "I have arrived, so I stop.",
            "This is the spot; I stop.", "I am where I need to be, so I stop."),
@@ -137,12 +138,13 @@ class PrivilegedAnnotator:
         goal_ids = set(request.goal_instance_ids)
         goal_in_view = [v for v in facts.visible if v.instance_id in goal_ids]
 
+        described = _join([_describe(v, here) for v in visible]) if visible else ""
         thoughts = [
             rng.choice(_GOAL_INTROS["track" if tracking else "search"]).format(goal=goal),
             rng.choice(_ROOM_LINES).format(room=room),
         ]
         if visible:
-            thoughts.append(rng.choice(_SEE_LINES).format(things=_join([_describe(v, here) for v in visible])))
+            thoughts.append(rng.choice(_SEE_LINES).format(things=described))
         else:
             thoughts.append(rng.choice(_EMPTY_VIEW))
         if remembered:
@@ -165,7 +167,7 @@ class PrivilegedAnnotator:
         thoughts.append(rng.choice(_REASONS[request.manoeuvre]))
         thoughts.append(f"Decision: {request.manoeuvre}.")
 
-        seen = _join([_describe(v, here) for v in visible]) if visible else "no notable objects"
+        seen = described if visible else "no notable objects"
         goal_state = "the goal is in view" if facts.goal_visible else "the goal is not in view"
         visited = _plural(len(facts.rooms_visited), "room")
         summary = f"In the {room}: {seen}; {goal_state}; {visited} visited so far."

@@ -109,7 +109,8 @@ def _columns(path: Path) -> set[str]:
 
 
 def _read_parquet(path: Path, columns: list[str]) -> pa.Table:
-    missing = [c for c in columns if c not in _columns(path)]
+    present = _columns(path)
+    missing = [c for c in columns if c not in present]
     if missing:
         raise AuditError(f"{path}: not a navdata shard (no column {missing[0]!r})")
     try:

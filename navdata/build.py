@@ -21,9 +21,10 @@ from typing import Any
 from tqdm import tqdm
 
 from annotators import ErrorBudget, ErrorBudgetExceeded, build_annotator
+from annotators.records import AnnotatorIdentity
 from filters import filter_class
 from navdata.executors import Executor, UnitFailed, WorkersLost, make_executor
-from navdata.fsutil import atomic_path, write_json_atomic, write_text_atomic
+from navdata.fsutil import atomic_path, remove_owned, write_json_atomic, write_text_atomic
 from navdata.manifest import (
     FORMAT,
     LEDGER,
@@ -31,7 +32,6 @@ from navdata.manifest import (
     content_hash,
     dataset_facts,
     file_entry,
-    ledger_reasons,
     selected_ratio,
 )
 from navdata.plan import WorkUnit, plan_units
@@ -95,12 +95,7 @@ def prepare_out_dir(out: Path, digest: str, overwrite: bool) -> None:
     recorded = _recorded_hash(out) if out.exists() else None
     foreign = out.exists() and recorded is None and any(out.iterdir())
     if overwrite and (foreign or (recorded is not None and recorded != digest)):
-        for name in OWNED_PATHS:
-            target = out / name
-            if target.is_dir():
-                shutil.rmtree(target)
-            else:
-                target.unlink(missing_ok=True)
+        remove_owned(out, OWNED_PATHS)
     elif recorded is not None and recorded != digest:
         raise BuildRefused(f"{out}: holds a build of a different recipe (hash {recorded[:12]}); "
                            "pass --overwrite to replace it")
@@ -206,7 +201,8 @@ def build(
                           "rerun the same command to resume") from None
     finally:
         bars.close()
-    manifest = assemble(out, recipe, digest, units, markers, executor.describe(), time.perf_counter() - started)
+    manifest = assemble(out, recipe, digest, units, markers, executor.describe(), time.perf_counter() - started,
+                        annotator.identity)
     return BuildOutcome(manifest, len(pending), len(units) - len(pending))
 
 
@@ -248,7 +244,7 @@ def _remove_stale(directory: Path, keep: set[Path]) -> None:
 
 def assemble(
     out: Path, recipe: Recipe, digest: str, units: list[WorkUnit], markers: dict[str, dict[str, Any]],
-    executor: dict[str, Any], build_seconds: float,
+    executor: dict[str, Any], build_seconds: float, annotator: AnnotatorIdentity,
 ) -> dict[str, Any]:
     """Write shards, episode files, ledger, card and manifest from the finished units, in plan order."""
     assemble_started = time.perf_counter()
@@ -272,15 +268,18 @@ def assemble(
     _remove_stale(out / DATA_DIR, set(step_files))
     _remove_stale(out / EPISODES_DIR, set(episode_files))
     ledger = out / LEDGER
+    ledger_lines = 0
     with atomic_path(ledger) as tmp, tmp.open("wb") as sink:  # streamed: the drops are never all in memory
         for unit in units:
             with UnitPaths.of(work_dir, unit.unit_id).ledger.open("rb") as part:
-                shutil.copyfileobj(part, sink)
+                for line in part:  # every unit ledger line ends in a newline
+                    sink.write(line)
+                    ledger_lines += 1
 
     files = {
         "data": [file_entry(out, p) | {"split": p.name.split("-")[0]} for p in step_files],
         "episodes": [file_entry(out, p) | {"split": p.name.split("-")[0]} for p in episode_files],
-        "ledger": [file_entry(out, ledger) | {"lines": sum(ledger_reasons(ledger).values())}],
+        "ledger": [file_entry(out, ledger) | {"lines": ledger_lines}],
     }
     facts = dataset_facts(out, [e["path"] for e in files["data"]])
     stages = _sum_stages(ordered)
@@ -289,7 +288,6 @@ def assemble(
     unit_seconds: Counter[str] = Counter()
     for marker in ordered:
         unit_seconds.update(marker["seconds"])
-    annotator = build_annotator(recipe.annotator.name, recipe.annotator.options).identity
     manifest = {
         "format": FORMAT,
         "name": recipe.name,

@@ -97,6 +97,7 @@ def build_parser() -> argparse.ArgumentParser:
     from navdata.cli_build import register as register_build_commands
     from navdata.cli_data import register as register_data_commands
     from sim.evaluate import POLICIES
+    from sim.mjcf import CAMERA_PRESETS
     from sim.records import TASK_SPLITS, TASKS
 
     parser = argparse.ArgumentParser(
@@ -123,7 +124,7 @@ def build_parser() -> argparse.ArgumentParser:
                     help="task split: ovon seen/synonym/unseen, track stt/dt/at (default: drawn per episode)")
     ev.add_argument("--episodes", type=_positive, default=20, help="number of episodes (default 20)")
     ev.add_argument("--seed", type=_seed, default=0, help="seed for apartments and episodes (default 0)")
-    ev.add_argument("--camera", choices=("habitat", "go2"), default="habitat", help="camera preset")
+    ev.add_argument("--camera", choices=tuple(CAMERA_PRESETS), default="habitat", help="camera preset")
     ev.add_argument("--resolution", type=_resolution, default=224, help="square frame size in pixels")
     ev.add_argument("--out", default=None, help="write per-episode records and aggregates to this JSON file")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")

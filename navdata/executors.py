@@ -36,7 +36,6 @@ from typing import Any, Protocol, TypeVar
 
 from annotators import Annotator, AnnotatorUnavailable, annotator_class, build_annotator
 from annotators.records import AnnotationRequest, AnnotationResponse, AnnotatorIdentity
-from navdata.headless import configure_headless_rendering
 from navdata.recipe import ComponentSpec
 
 Item = TypeVar("Item")
@@ -137,7 +136,7 @@ class LocalProcessExecutor(_InProcess):
         attempts: Counter[int] = Counter()
         context = multiprocessing.get_context("spawn")
         while pending:
-            pool = ProcessPoolExecutor(self.workers, mp_context=context, initializer=configure_headless_rendering)
+            pool = ProcessPoolExecutor(self.workers, mp_context=context, initializer=_one_render_thread)
             running: dict[Future[Result], tuple[int, Item]] = {}
             broken = False
             try:
@@ -175,6 +174,13 @@ def _remote_traceback(error: BaseException) -> str:
     """The worker-side traceback concurrent.futures attaches to an exception raised in a worker process."""
     remote = getattr(error.__cause__, "tb", None)
     return remote if isinstance(remote, str) else "".join(traceback.format_exception(error))
+
+
+def _one_render_thread() -> None:
+    """Worker initializer: headless GL with one llvmpipe thread (imports sim, which imports no MuJoCo yet)."""
+    from sim.gl import configure
+
+    configure(threads=1)
 
 
 def worker_env() -> dict[str, str]:

@@ -33,10 +33,10 @@ import pyarrow.parquet as pq
 import yaml
 from datasets import Features, Image, List, Value
 
-from navdata.fsutil import sha256_file, write_json_atomic, write_text_atomic
+from navdata.fsutil import remove_owned, sha256_file, write_json_atomic, write_text_atomic
 from navdata.manifest import FORMAT as BUILD_FORMAT
 from navdata.manifest import MANIFEST, content_hash, file_entry
-from navdata.plan import derive_seed
+from navdata.plan import derive_seed, largest_remainder
 from navdata.recipe import RecipeError, ShardSpec, canonical_json, load_yaml, parse_config, recipe_to_dict
 from navdata.records import THINK_OFF, THINK_ON
 from navdata.shards import DATA_DIR, SPLITS, shard_name, write_table
@@ -383,14 +383,6 @@ def _prepare_videoqa(spec: SourceSpec, mix: MixSpec, where: str, work: Path,
 # Counts and order.
 
 
-def _largest_remainder(total: int, weights: Sequence[float]) -> list[int]:
-    raw = [total * w / sum(weights) for w in weights]
-    counts = [math.floor(r) for r in raw]
-    for i in sorted(range(len(raw)), key=lambda i: (-(raw[i] - counts[i]), i))[: total - sum(counts)]:
-        counts[i] += 1
-    return counts
-
-
 def mix_counts(available: Sequence[int], ratios: Sequence[float | None], caps: Sequence[int | None],
                total: int | None) -> list[int]:
     """Rows drawn per source. With ratios: the largest mixture (at most `total`) in which every source's share
@@ -399,13 +391,13 @@ def mix_counts(available: Sequence[int], ratios: Sequence[float | None], caps: S
     if ratios[0] is None:
         counts = list(limits)
         if total is not None and sum(counts) > total:
-            counts = _largest_remainder(total, counts)
+            counts = largest_remainder(total, counts)
         return counts
     weights = [r / sum(ratios) for r in ratios]
     size = min(math.floor(limit / w + 1e-9) for limit, w in zip(limits, weights, strict=True))
     size = min(size, total) if total is not None else size
     # size * w <= limit for every source, and rounding up a share never passes the integer limit above it
-    return _largest_remainder(size, weights)
+    return largest_remainder(size, weights)
 
 
 def _positions(counts: Sequence[int], seed: int) -> list[np.ndarray]:
@@ -436,12 +428,7 @@ def _prepare_out(out: Path, overwrite: bool) -> None:
         if not overwrite:
             raise MixError(f"{out}: not empty; choose an empty --out or pass --overwrite (which replaces only "
                            "what a mix writes)")
-        for name in _OWNED:  # only what a mix writes
-            target = out / name
-            if target.is_dir():
-                shutil.rmtree(target)
-            else:
-                target.unlink(missing_ok=True)
+        remove_owned(out, _OWNED)  # only what a mix writes
     (out / _WORK).mkdir(parents=True, exist_ok=True)
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import hashlib
 import math
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 from navdata.recipe import Recipe
@@ -32,7 +33,7 @@ class WorkUnit:
         return dict(self.__dict__)
 
 
-def _largest_remainder(total: int, weights: list[float]) -> list[int]:
+def largest_remainder(total: int, weights: Sequence[float]) -> list[int]:
     """Integers summing to `total`, proportional to `weights`; ties go to the earlier entry."""
     raw = [total * w / sum(weights) for w in weights]
     counts = [math.floor(r) for r in raw]
@@ -45,7 +46,7 @@ def _largest_remainder(total: int, weights: list[float]) -> list[int]:
 def scene_splits(recipe: Recipe) -> list[str]:
     """The split of each scene: consecutive blocks of scenes, sized by the recipe's shares."""
     weights = [getattr(recipe.splits, s) for s in SPLITS]
-    counts = _largest_remainder(recipe.scenes.count, weights)
+    counts = largest_remainder(recipe.scenes.count, weights)
     return [split for split, n in zip(SPLITS, counts, strict=True) for _ in range(n)]
 
 
@@ -75,6 +76,6 @@ def plan_units(recipe: Recipe) -> list[WorkUnit]:
                 ))
     units.sort(key=lambda u: (SPLITS.index(u.split), u.scene_index, list(shares).index(u.task), u.unit_id))
     if recipe.limit_episodes is not None and recipe.limit_episodes < sum(u.count for u in units):
-        counts = _largest_remainder(recipe.limit_episodes, [u.count for u in units])
+        counts = largest_remainder(recipe.limit_episodes, [u.count for u in units])
         units = [WorkUnit(**(u.as_dict() | {"count": n})) for u, n in zip(units, counts, strict=True) if n]
     return units

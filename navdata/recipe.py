@@ -19,6 +19,7 @@ import yaml
 
 from annotators import annotator_class, annotator_names
 from filters import filter_class, filter_names
+from sim.mjcf import CAMERA_PRESETS as SIM_CAMERAS
 from sim.records import TASK_SPLITS, TASKS
 
 THINK_TRIGGERS = (
@@ -32,7 +33,7 @@ THINK_TRIGGERS = (
     "distractor_close",
     "stop",
 )
-CAMERA_PRESETS = ("habitat", "go2")
+CAMERA_PRESETS = tuple(SIM_CAMERAS)  # the simulator's presets, in its order
 
 
 class RecipeError(ValueError):

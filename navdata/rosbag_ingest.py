@@ -36,12 +36,13 @@ import yaml
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.typesys import Stores, get_typestore
 
-from navdata.fsutil import sha256_file, write_json_atomic
+from navdata.fsutil import remove_owned, sha256_file, write_json_atomic
 from navdata.manifest import MANIFEST
 from navdata.plan import WorkUnit
 from navdata.recipe import Recipe, RecipeError, parse_recipe
 from navdata.think import NO_SIM_FACTS
 from sim.records import Episode, GoalSpec, Pose, Step, StepFacts
+from sim.rollout import trajectory_labels, wrap
 
 IMAGE, COMPRESSED, ODOMETRY = "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "nav_msgs/msg/Odometry"
 RAW_ENCODINGS = ("rgb8", "bgr8", "mono8")
@@ -154,8 +155,7 @@ class _Odometry:
 
     def at(self, t: float) -> Pose:
         yaw = float(np.interp(t, self.t, self.yaw))
-        return Pose(float(np.interp(t, self.t, self.x)), float(np.interp(t, self.t, self.y)),
-                    (yaw + math.pi) % (2 * math.pi) - math.pi)
+        return Pose(float(np.interp(t, self.t, self.x)), float(np.interp(t, self.t, self.y)), wrap(yaw))
 
 
 def _store_of(path: Path) -> tuple[int, Any]:
@@ -174,7 +174,7 @@ def _connection(reader: AnyReader, topic: str, msgtypes: Sequence[str], path: Pa
 
 
 def _moved_enough(last: Pose, pose: Pose, spacing: float, turn: float) -> bool:
-    turned = abs((pose.yaw - last.yaw + math.pi) % (2 * math.pi) - math.pi)
+    turned = abs(wrap(pose.yaw - last.yaw))
     return math.hypot(pose.x - last.x, pose.y - last.y) >= spacing or turned >= turn
 
 
@@ -244,8 +244,6 @@ _NO_FACTS = StepFacts(room_id="", room_type="unknown", rooms_visited=(), room_ex
 
 
 def bag_episode(log: BagLog, options: IngestOptions, goal_image: np.ndarray | None, digest: str) -> Episode:
-    from sim.rollout import trajectory_labels
-
     labels = trajectory_labels(log.poses, options.horizon)
     t0 = log.stamps[0]
     steps = [Step(i, round(t - t0, 6), pose, frame, label, i == len(log.frames) - 1, _NO_FACTS)
@@ -259,7 +257,7 @@ def bag_episode(log: BagLog, options: IngestOptions, goal_image: np.ndarray | No
         instruction=options.instruction,
         goal=GoalSpec(kind, category, (), goal_words, None, goal_image),
         start=log.poses[0], steps=steps, geodesic_start=math.nan, camera=f"rosbag:{options.image_topic}",
-        step_dt=float(np.median(np.diff(log.stamps))) if len(log.stamps) > 1 else 0.0,
+        step_dt=float(np.median(np.diff(log.stamps))),  # read_bag guarantees two frames or more
         info={"facts": NO_SIM_FACTS, "bag": log.path.name, "ros": log.ros, "duration_s": round(log.stamps[-1] - t0, 3)},
     )
 
@@ -372,11 +370,10 @@ def ingest(bags: Sequence[Path], out: Path, options: IngestOptions, *, overwrite
     created = not out.exists()
     tmp = _prepare_out(out, overwrite)
     try:
-        logs, episodes, records = [], [], []
+        episodes, records = [], []
         for path in paths:
             log = read_bag(path, options)
             digest = bag_digest(path)
-            logs.append(log)
             episodes.append(bag_episode(log, options, goal_image, digest))
             records.append({"path": str(path), "sha256": digest, "ros": log.ros, "image_type": log.image_type,
                             "episode_id": episodes[-1].episode_id, **dict(sorted(log.counts.items()))})
@@ -388,12 +385,7 @@ def ingest(bags: Sequence[Path], out: Path, options: IngestOptions, *, overwrite
             "think_triggers": "episode_start, stop and branch (turn decisions) from motion; interval fill",
         }}
         write_json_atomic(tmp / MANIFEST, manifest)
-        for name in _OUTPUTS:  # replace only what an ingestion writes; the manifest moves last
-            target = out / name
-            if target.is_dir():
-                shutil.rmtree(target)
-            else:
-                target.unlink(missing_ok=True)
+        remove_owned(out, _OUTPUTS)  # replace only what an ingestion writes; the manifest moves last
         for name in _OUTPUTS:
             os.replace(tmp / name, out / name)
     finally:

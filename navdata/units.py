@@ -34,9 +34,9 @@ T = TypeVar("T")
 
 def sim_episodes(recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
     """Expert rollouts from the MuJoCo simulator."""
-    from navdata.headless import configure_headless_rendering
+    from sim.gl import configure
 
-    configure_headless_rendering()
+    configure(threads=1)
     from sim.layout import SceneConfig
     from sim.rollout import RolloutConfig, rollout_episodes
 

@@ -22,13 +22,15 @@ from sim.metrics import (
     goal_metrics,
 )
 from sim.nmpc import NMPCConfig, TrajectoryExecutor, UnicycleNMPC
-from sim.planning import resample
+from sim.planning import arc_lengths, resample
 from sim.records import TASKS, Pose
 from sim.rollout import (
     RolloutConfig,
     Scene,
     make_specs,
+    place_people,
     plan_goal_poses,
+    stage_people,
     to_robot_frame,
     with_goal_image,
 )
@@ -82,6 +84,8 @@ class ExpertPolicy:
     def reset(self, context: EpisodeContext) -> None:
         self.ctx = context
         self.state = context.privileged
+        route = self.state["spec"].follow_route
+        self.route_s = None if route is None else arc_lengths(route)  # tracking: arc length along the route
 
     def act(self, observations: Sequence[Observation], instruction: str) -> Action:
         pose: Pose = self.state["pose"]()
@@ -103,8 +107,7 @@ class ExpertPolicy:
     def _follow(self, pose: Pose) -> Action:
         spec: EpisodeSpec = self.state["spec"]
         k = self.state["step"]()
-        route = spec.follow_route
-        s_route = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+        route, s_route = spec.follow_route, self.route_s
         target = spec.people[0].path
         now, prev = target[min(k, len(target) - 1)], target[max(0, min(k, len(target) - 1) - 1)]
         v_target = (now[3] - prev[3]) / self.cfg.step_dt
@@ -175,18 +178,15 @@ def _pushes_in(scene: Scene, here: Pose, there: Pose) -> bool:
     """True when moving from `here` to `there` touches an obstacle and gets no farther from it; moving away
     from an obstacle the robot already touches is allowed, or it could never get free."""
     grid = scene.grid
-    return grid.collides(there.x, there.y) and grid.clearance[grid.cell(there.x, there.y)] <= grid.clearance[
-        grid.cell(here.x, here.y)]
+    clearance = grid.clearance[grid.cell(there.x, there.y)]
+    return clearance < grid.radius and clearance <= grid.clearance[grid.cell(here.x, here.y)]
 
 
 def _on_grid(scene: Scene, pose: Pose) -> Pose:
     """Snap a pose that drifted into an obstacle's inflation onto the nearest free cell."""
     if scene.grid.is_free(pose.x, pose.y):
         return pose
-    free = scene.grid.free_cells()
-    r, c = scene.grid.cell(pose.x, pose.y)
-    k = int(np.argmin(np.hypot(free[:, 0] - r, free[:, 1] - c)))
-    x, y = scene.grid.point(int(free[k, 0]), int(free[k, 1]))
+    x, y = scene.grid.point(*scene.grid.nearest_free_cell(pose.x, pose.y))
     return Pose(x, y, pose.yaw)
 
 
@@ -251,10 +251,7 @@ class Evaluator:
 
     def run_episode(self, scene: Scene, spec: EpisodeSpec, policy: Policy) -> EpisodeResult:
         cfg, world = self.cfg, scene.world
-        for slot in range(len(world.labels) - len(scene.layout.instances)):
-            world.park_person(slot)
-        for person in spec.people:
-            world.dress_person(person.slot, person.shirt, person.pants, person.skin)
+        stage_people(world, spec)
         state: dict = {"pose": spec.start, "step": 0}
         goal_image = None
         if spec.task == "imagenav":
@@ -296,28 +293,26 @@ class Evaluator:
         reference = len(target)
         cap = min(cfg.max_track_steps, MAX_STEPS["track"])
         observations: list[Observation] = []
-        length, collisions, k = 0.0, 0, 0
+        length, collisions = 0.0, 0
+        last = min(reference, cap) - 1
         slot = len(scene.layout.instances)  # the target's label index in the segmentation
-        for k in range(min(reference, cap)):
+        for k in range(last + 1):
             state["step"] = k
-            for person in spec.people:
-                x, y, yaw = person.path[min(k, len(person.path) - 1), :3]
-                world.set_person(person.slot, float(x), float(y), float(yaw))
+            place_people(world, spec, k)
             pose = state["pose"]
             rgb, _, seg = world.render(pose)
             frac = world.pixel_fractions(seg).get(slot, 0.0)
             observations.append(Observation(k, k * cfg.step_dt, rgb))
             if not meter.update(math.hypot(target[k, 0] - pose.x, target[k, 1] - pose.y), frac):
                 break
-            if k == min(reference, cap) - 1:
+            if k == last:
                 break
             action = policy.act(observations, spec.instruction)
             state["pose"], moved, blocked = self._drive(scene, executor, pose, action)
             length += moved
             collisions += blocked
-        ended_early = meter.ended
-        result = meter.finish(target_finished=not ended_early and reference <= cap,
-                              step_cap_hit=not ended_early and reference > cap, reference_length=reference)
+        result = meter.finish(target_finished=not meter.ended and reference <= cap,
+                              step_cap_hit=not meter.ended and reference > cap, reference_length=reference)
         return EpisodeResult(spec.episode_id, spec.task, spec.task_split, scene.scene_id, spec.instruction,
                              result.steps, round(length, 4), collisions, float(result.success),
                              following_steps=result.following_steps, reference_length=reference,

@@ -109,17 +109,26 @@ class NavGrid:
         dist_full.ravel()[self._cells] = dist
         return Field(dist_full, pred)
 
+    def nearest_free_cell(self, x: float, y: float, within: int | None = None) -> tuple[int, int] | None:
+        """The free cell closest to (x, y), searched within `within` cells (None: the whole grid)."""
+        r, c = self.cell(x, y)
+        r0, c0 = (0, 0) if within is None else (max(0, r - within), max(0, c - within))
+        window = self.free if within is None else self.free[r0:r + within + 1, c0:c + within + 1]
+        free = np.argwhere(window) + (r0, c0)
+        if len(free) == 0:
+            return None
+        k = int(np.argmin(np.hypot(free[:, 0] - r, free[:, 1] - c)))
+        return int(free[k, 0]), int(free[k, 1])
+
     def distance(self, fld: Field, x: float, y: float) -> float:
         """Geodesic distance from (x, y) to the field's sources; off-grid points take the nearest free cell."""
         r, c = self.cell(x, y)
         if self._node[r, c] >= 0:
             return float(fld.distance[r, c])
-        free = np.argwhere(self.free[max(0, r - 6):r + 7, max(0, c - 6):c + 7])
-        if len(free) == 0:
+        near = self.nearest_free_cell(x, y, within=6)
+        if near is None:
             return math.inf
-        free += (max(0, r - 6), max(0, c - 6))
-        k = int(np.argmin(np.hypot(free[:, 0] - r, free[:, 1] - c)))
-        return float(fld.distance[free[k, 0], free[k, 1]]) + float(np.hypot(*(free[k] - (r, c)))) * self.res
+        return float(fld.distance[near]) + float(np.hypot(near[0] - r, near[1] - c)) * self.res
 
     def path(self, fld: Field, x: float, y: float) -> np.ndarray:
         """World points from (x, y) down the predecessor tree to the nearest source; empty if unreachable."""
@@ -196,12 +205,16 @@ def smooth_path(grid: NavGrid, points: np.ndarray, window: int = 9) -> np.ndarra
     return smooth
 
 
+def arc_lengths(points: np.ndarray) -> np.ndarray:
+    """Cumulative distance along a polyline from its first point, one value per point."""
+    return np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(points, axis=0), axis=1))])
+
+
 def resample(points: np.ndarray, spacing: float) -> np.ndarray:
     """Points every `spacing` metres of arc length along a polyline, the last point always included."""
     if len(points) < 2:
         return points.copy()
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
+    s = arc_lengths(points)
     if s[-1] < 1e-9:
         return points[:1].copy()
     targets = np.arange(0.0, s[-1], spacing)

@@ -20,6 +20,11 @@ TASK_SPLITS = {
 }
 
 
+def wrap(angle):
+    """An angle (or array of angles) in radians, folded into [-pi, pi)."""
+    return (angle + math.pi) % (2 * math.pi) - math.pi
+
+
 @dataclass(frozen=True)
 class Pose:
     """Planar robot pose in the world frame (metres, radians, yaw counter-clockwise from +x)."""

@@ -14,8 +14,8 @@ import numpy as np
 from sim.layout import Layout, SceneConfig, generate_layout
 from sim.metrics import MAX_VIEW_FRACTION, MIN_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS
-from sim.planning import Field, NavGrid, resample, smooth_path
-from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepFacts
+from sim.planning import Field, NavGrid, arc_lengths, resample, smooth_path
+from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepFacts, wrap
 from sim.tasks import FOLLOW_GAP, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
 from sim.world import World
 
@@ -64,15 +64,11 @@ class RolloutConfig:
         return math.radians(self.turn_step_deg)
 
 
-def wrap(angle: float) -> float:
-    return (angle + math.pi) % (2 * math.pi) - math.pi
-
-
 def to_robot_frame(pose: Pose, points: np.ndarray) -> np.ndarray:
     """World (x, y, yaw) rows into the frame of `pose`: x forward, y left, theta relative heading."""
     c, s = math.cos(pose.yaw), math.sin(pose.yaw)
     dx, dy = points[:, 0] - pose.x, points[:, 1] - pose.y
-    theta = (points[:, 2] - pose.yaw + math.pi) % (2 * math.pi) - math.pi
+    theta = wrap(points[:, 2] - pose.yaw)
     return np.stack([c * dx + s * dy, -s * dx + c * dy, theta], axis=1).astype(np.float32)
 
 
@@ -166,7 +162,7 @@ def track_expert_poses(spec: EpisodeSpec, cfg: RolloutConfig) -> list[Pose]:
     """Follow the target's own route, FOLLOW_GAP metres of arc behind it, turning to face it."""
     route = spec.follow_route
     assert route is not None
-    s_route = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(route, axis=0), axis=1))])
+    s_route = arc_lengths(route)
     target = spec.people[0].path
     max_turn = 2 * cfg.turn_step
 
@@ -204,7 +200,15 @@ def trajectory_labels(poses: list[Pose], horizon: int) -> list[np.ndarray]:
     return labels
 
 
-def _place_people(world: World, spec: EpisodeSpec, k: int) -> None:
+def stage_people(world: World, spec: EpisodeSpec) -> None:
+    """Park every person slot, then dress the episode's people (their positions come per step)."""
+    world.park_everyone()
+    for person in spec.people:
+        world.dress_person(person.slot, person.shirt, person.pants, person.skin)
+
+
+def place_people(world: World, spec: EpisodeSpec, k: int) -> None:
+    """Move the episode's people to where their walks put them at step k (the last pose after the end)."""
     for person in spec.people:
         x, y, yaw = person.path[min(k, len(person.path) - 1), :3]
         world.set_person(person.slot, float(x), float(y), float(yaw))
@@ -213,10 +217,7 @@ def _place_people(world: World, spec: EpisodeSpec, k: int) -> None:
 def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str = "train") -> Episode:
     """Render the expert's episode: frames, poses, labels and privileged facts per step."""
     world = scene.world
-    for slot in range(len(world.labels) - len(scene.layout.instances)):
-        world.park_person(slot)
-    for person in spec.people:
-        world.dress_person(person.slot, person.shirt, person.pants, person.skin)
+    stage_people(world, spec)
     tracking = spec.task == "track"
     if tracking:
         poses = track_expert_poses(spec, cfg)
@@ -231,7 +232,7 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
     steps, visited = [], []
     n_objects = len(scene.layout.instances)
     for k, pose in enumerate(poses):
-        _place_people(world, spec, k)
+        place_people(world, spec, k)
         rgb, depth, seg = world.render(pose, depth=cfg.depth)
         visible = world.visible(pose, seg)
         room = scene.layout.room_at(pose.x, pose.y)
@@ -276,8 +277,7 @@ def with_goal_image(scene: Scene, spec: EpisodeSpec) -> GoalSpec:
     k = int(good[len(good) // 2]) if len(good) else int(np.argmax(dist))
     x, y = float(xy[k, 0]), float(xy[k, 1])
     pose = Pose(round(x, 4), round(y, 4), round(math.atan2(inst.y - y, inst.x - x), 4))
-    for slot in range(len(scene.world.labels) - len(scene.layout.instances)):
-        scene.world.park_person(slot)
+    scene.world.park_everyone()
     rgb, _, _ = scene.world.render(pose, segmentation=False)
     return GoalSpec(spec.goal.kind, spec.goal.category, spec.goal.instance_ids, spec.goal.description, pose, rgb)
 
@@ -301,8 +301,8 @@ def make_specs(scene: Scene, task: str, count: int, seed: int, cfg: RolloutConfi
         episode_id = f"{task}-{scene.scene_id}-s{seed}-{index:04d}"
         index += 1
         try:
-            spec, _ = make_spec(task, split, episode_id, rng, scene.layout, scene.grid, scene.reachable,
-                                scene.views, cfg.step_dt, cfg.max_track_steps)
+            spec = make_spec(task, split, episode_id, rng, scene.layout, scene.grid, scene.reachable,
+                             scene.views, cfg.step_dt, scene.goal_field, cfg.max_track_steps)
         except EpisodeUnavailable:
             continue
         made += 1

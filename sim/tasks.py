@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import math
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import numpy as np
@@ -18,7 +19,7 @@ from sim.catalog import (
 )
 from sim.layout import Instance, Layout
 from sim.mjcf import PERSON_SLOTS
-from sim.planning import NavGrid, resample, smooth_path
+from sim.planning import Field, NavGrid, arc_lengths, resample, smooth_path
 from sim.records import TASK_SPLITS, TASKS, GoalSpec, Pose
 
 OVON_SEEN = ("chair", "bed", "sofa", "toilet", "tv_monitor", "plant", "table", "refrigerator", "sink", "bookshelf")
@@ -170,7 +171,7 @@ def _timed(rng: np.random.Generator, route: np.ndarray, dt: float, steps: int | 
            speed: tuple[float, float] = (0.35, 0.9)) -> np.ndarray:
     """Positions along `route` every dt seconds at a speed that changes at random every couple of seconds."""
     fine = resample(route, 0.02)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(fine, axis=0), axis=1))])
+    s = arc_lengths(fine)
     out, pos, v = [], 0.0, float(rng.uniform(*speed))
     while True:
         if rng.random() < dt / 2.0:
@@ -195,8 +196,9 @@ def _loop_walk(rng, grid, reachable, steps: int, dt: float) -> np.ndarray:
 
 def make_spec(task: str, task_split: str, episode_id: str, rng: np.random.Generator, layout: Layout,
               grid: NavGrid, reachable: np.ndarray, views: dict[str, np.ndarray], dt: float,
-              max_track_steps: int = 300) -> tuple[EpisodeSpec, np.ndarray | None]:
-    """The spec of one episode and, for goal tasks, the goal's view-point cells."""
+              goal_field: Callable[[tuple[str, ...]], Field], max_track_steps: int = 300) -> EpisodeSpec:
+    """The spec of one episode. `goal_field` gives the geodesic field of a goal's view points (a cache: the
+    expert and the metrics need the same field later)."""
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r} (choose from {', '.join(TASKS)})")
     if task_split not in TASK_SPLITS[task]:
@@ -205,7 +207,7 @@ def make_spec(task: str, task_split: str, episode_id: str, rng: np.random.Genera
     for iid in views:
         by_cat.setdefault(layout.instance(iid).category, []).append(iid)
     if task == "track":
-        return _track_spec(task_split, episode_id, rng, grid, reachable, dt, max_track_steps), None
+        return _track_spec(task_split, episode_id, rng, grid, reachable, dt, max_track_steps)
     if task == "imagenav":
         iid = _pick(rng, sorted(views))
         goal = GoalSpec("instance", layout.instance(iid).category, (iid,), "the place in the goal image")
@@ -231,9 +233,8 @@ def make_spec(task: str, task_split: str, episode_id: str, rng: np.random.Genera
             name = _pick(rng, CATEGORY_SYNONYMS[category]) if task_split == "synonym" else CATEGORY_NAMES[category]
             goal = GoalSpec("category", category, ids, name)
             instruction = _pick(rng, OBJECT_TEMPLATES).format(name=name)
-    cells = np.concatenate([views[i] for i in ids])
-    start = sample_start(rng, grid, reachable, grid.field(cells))
-    return EpisodeSpec(episode_id, task, task_split, instruction, goal, start), cells
+    start = sample_start(rng, grid, reachable, goal_field(ids))
+    return EpisodeSpec(episode_id, task, task_split, instruction, goal, start)
 
 
 def _track_spec(task_split, episode_id, rng, grid, reachable, dt, max_steps) -> EpisodeSpec:
@@ -248,7 +249,7 @@ def _track_spec(task_split, episode_id, rng, grid, reachable, dt, max_steps) -> 
         raise EpisodeUnavailable("no long enough walking route for a target")
     # the robot starts on the route; the target starts FOLLOW_GAP metres ahead of it
     fine = resample(route, 0.02)
-    s = np.concatenate([[0.0], np.cumsum(np.linalg.norm(np.diff(fine, axis=0), axis=1))])
+    s = arc_lengths(fine)
     k = int(np.searchsorted(s, FOLLOW_GAP))
     robot_xy, target_route = fine[0], fine[k:]
     walk = _timed(rng, target_route, dt)

@@ -18,10 +18,10 @@ from typing import TYPE_CHECKING
 import cv2
 import numpy as np
 
-import sim.gl  # noqa: F401  (picks the headless GL backend before anything loads MuJoCo)
 from sim.catalog import COLORS, ROOM_NAMES
 from sim.layout import Layout, Rect, Room, SceneConfig
 from sim.mjcf import CAMERA_PRESETS
+from sim.planning import arc_lengths
 from sim.records import TASKS, Episode, Pose
 
 if TYPE_CHECKING:
@@ -205,8 +205,7 @@ def _dashed(img: np.ndarray, points: np.ndarray, rgb: RGB, thickness: int, dash:
     """A dashed polyline in pixel coordinates, dashes measured along the line."""
     if len(points) < 2:
         return
-    seg = np.linalg.norm(np.diff(points, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
+    s = arc_lengths(points)
     if s[-1] <= 0:
         return
     period = dash + gap
@@ -676,8 +675,8 @@ def _path_chevrons(img: np.ndarray, px: np.ndarray, spacing: float) -> None:
     """Small white arrowheads along the path, every `spacing` pixels, showing the direction of travel."""
     if len(px) < 2:
         return
-    seg = np.linalg.norm(np.diff(px, axis=0), axis=1)
-    s = np.concatenate([[0.0], np.cumsum(seg)])
+    s = arc_lengths(px)
+    seg = np.diff(s)
     if s[-1] < 2 * spacing:
         return
     for d in np.arange(spacing, s[-1] - spacing * 0.6, spacing):

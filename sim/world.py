@@ -11,7 +11,7 @@ from sim.catalog import COLORS
 from sim.layout import Layout
 from sim.metrics import MIN_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS, PARKED_Z, PERSON_SLOTS, CameraPreset, build_mjcf
-from sim.records import Pose, VisibleInstance
+from sim.records import Pose, VisibleInstance, wrap
 
 MIN_VISIBLE_FRACTION = MIN_VIEW_FRACTION  # one threshold for "visible" everywhere: about 100 px at 224x224
 
@@ -44,8 +44,7 @@ class World:
             body_label[self.model.body(f"person/{k}").id] = len(layout.instances) + k
         self._geom_label = np.append(body_label[self.model.geom_bodyid], -1)  # index -1 (background) -> -1
         self._centers = np.array([[i.x, i.y] for i in layout.instances] + [[0.0, 0.0]] * PERSON_SLOTS)
-        for k in range(PERSON_SLOTS):
-            self.park_person(k)
+        self.park_everyone()
 
     @property
     def renderer(self) -> mujoco.Renderer:
@@ -77,6 +76,10 @@ class World:
     def park_person(self, slot: int) -> None:
         self.data.mocap_pos[self._person_mocap[slot]] = (0.0, 0.0, PARKED_Z)
         self._centers[len(self.layout.instances) + slot] = (1e6, 1e6)
+
+    def park_everyone(self) -> None:
+        for slot in range(PERSON_SLOTS):
+            self.park_person(slot)
 
     def dress_person(self, slot: int, shirt: str, pants: str, skin: tuple[float, float, float]) -> None:
         """Clothing is geom colour: change it per episode without rebuilding the model."""
@@ -124,7 +127,7 @@ class World:
                 continue
             iid, category, color, room_id = self.labels[k]
             dx, dy = self._centers[k] - (pose.x, pose.y)
-            bearing = math.degrees(_wrap(math.atan2(dy, dx) - pose.yaw))
+            bearing = math.degrees(wrap(math.atan2(dy, dx) - pose.yaw))
             out.append(VisibleInstance(iid, category, color, room_id, round(bearing, 1),
                                        round(float(math.hypot(dx, dy)), 3), round(frac, 5)))
         return tuple(sorted(out, key=lambda v: (v.distance, v.instance_id)))
@@ -134,5 +137,3 @@ def _yaw_quat(yaw: float) -> tuple[float, float, float, float]:
     return (math.cos(yaw / 2), 0.0, 0.0, math.sin(yaw / 2))
 
 
-def _wrap(angle: float) -> float:
-    return (angle + math.pi) % (2 * math.pi) - math.pi
