@@ -57,6 +57,12 @@ def run_eval(args: argparse.Namespace) -> int:
     from sim.evaluate import POLICIES, Evaluator, aggregate, result_records
     from sim.rollout import RolloutConfig
 
+    if args.out:  # refuse a bad destination before the episodes are run, not after
+        out = Path(args.out)
+        if out.is_dir():
+            raise ValueError(f"--out {args.out}: is a directory")
+        if not out.resolve().parent.is_dir():
+            raise ValueError(f"--out {args.out}: output directory does not exist: {out.resolve().parent}")
     cfg = RolloutConfig(camera=args.camera, width=args.resolution, height=args.resolution)
     evaluator = Evaluator(cfg, _scene_config(args))  # validates the flags before any work starts
     policy = POLICIES[args.policy](cfg, args.seed)

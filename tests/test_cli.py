@@ -23,6 +23,7 @@ def navdata(*args: str, cwd=None) -> subprocess.CompletedProcess:
     (["eval", "--task", "objectnav", "--split", "dt"], "not a split of objectnav"),
     (["eval", "--task", "track", "--resolution", "4"], "16..2048"),
     (["render-scene", "--seed", "-1", "--out", "x.png"], "must be >= 0"),
+    (["eval", "--task", "objectnav", "--episodes", "1", "--out", "nodir/r.json"], "output directory does not exist"),
 ])
 def test_bad_input_is_one_line_and_exit_2(tmp_path, args, needle):
     proc = navdata(*args, cwd=tmp_path)
