@@ -17,6 +17,7 @@ from annotators.records import (
     STOP,
     TURN_LEFT,
     TURN_RIGHT,
+    WAIT,
     AnnotationRequest,
     AnnotationResponse,
     AnnotatorIdentity,
@@ -58,6 +59,8 @@ _REASONS = {
                 "The way on bends to the left.", "I should turn left to line up with the route."),
     TURN_RIGHT: ("The route continues to my right.", "I need to swing right to follow the path.",
                    "The way on bends to the right.", "I should turn right to line up with the route."),
+    WAIT: ("I hold my position for a moment.", "There is no need to move yet, so I wait here.",
+           "I stay where I am for now.", "I wait on the spot and keep watching."),
     STOP: ("I am close enough, so I stop here.", "I have arrived, so I stop.",
            "This is the spot; I stop.", "I am where I need to be, so I stop."),
 }
@@ -104,7 +107,7 @@ class PrivilegedOptions:
 @register_annotator("privileged")
 class PrivilegedAnnotator:
     Options = PrivilegedOptions
-    VERSION = "1.2.0"
+    VERSION = "1.3.0"
 
     error_budget = None  # it cannot fail
 

@@ -22,7 +22,7 @@ from annotators.records import MANOEUVRES, AnnotationRequest, bearing_words, cat
 from sim.records import StepFacts
 
 MAX_HISTORY_FRAMES = 32  # frames a request carries; each annotator sends its own last k of them
-DEFAULT_TEMPLATE = "nav_adacot_v1"
+DEFAULT_TEMPLATE = "nav_adacot_v2"  # v2: "wait" (stand still, go on) is not "stop" (the episode ends)
 TEMPLATES_DIR = Path(__file__).resolve().parent / "templates"
 _IMAGES_SLOT = "{images}"
 _NAME = re.compile(r"[a-z0-9_]+")

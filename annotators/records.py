@@ -7,38 +7,20 @@ triple. Nothing here knows about the pipeline that moves these records around.
 
 from __future__ import annotations
 
-import math
 import re
 from dataclasses import dataclass
 
 import numpy as np
 
+# re-exported: the manoeuvre vocabulary is part of every annotator's contract
+from sim.geometry import FORWARD as FORWARD
+from sim.geometry import MANOEUVRES as MANOEUVRES
+from sim.geometry import STOP as STOP
+from sim.geometry import TURN_LEFT as TURN_LEFT
+from sim.geometry import TURN_RIGHT as TURN_RIGHT
+from sim.geometry import WAIT as WAIT
+from sim.geometry import expert_manoeuvre as expert_manoeuvre
 from sim.records import StepFacts, VisibleInstance
-
-FORWARD, TURN_LEFT, TURN_RIGHT, STOP = "forward", "turn left", "turn right", "stop"
-MANOEUVRES = (FORWARD, TURN_LEFT, TURN_RIGHT, STOP)
-
-# A waypoint this close to the robot counts as standing still; a heading change beyond the turn angle is a turn.
-_STILL_METRES = 0.05
-_TURN_DEG = 15.0
-_LOOKAHEAD_WAYPOINTS = 2
-
-
-def expert_manoeuvre(trajectory: np.ndarray, stop: bool) -> str:
-    """The expert's next manoeuvre in words, read from the trajectory label (robot frame, x ahead, y left)."""
-    if stop or len(trajectory) == 0:
-        return STOP
-    ahead = trajectory[:_LOOKAHEAD_WAYPOINTS]
-    end_x, end_y, end_theta = (float(v) for v in ahead[-1])
-    if math.hypot(end_x, end_y) < _STILL_METRES and abs(math.degrees(end_theta)) < _TURN_DEG:
-        return STOP
-    heading_deg = math.degrees(end_theta)
-    if heading_deg > _TURN_DEG:
-        return TURN_LEFT
-    if heading_deg < -_TURN_DEG:
-        return TURN_RIGHT
-    return FORWARD
-
 
 # Object nouns the grounding check recognises, each mapped to the simulator's canonical category.
 OBJECT_VOCABULARY: dict[str, str] = {

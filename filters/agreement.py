@@ -1,7 +1,12 @@
-"""Expert agreement: the manoeuvre the reasoning decides on must be the expert trajectory's next manoeuvre."""
+"""Expert agreement: the manoeuvre the reasoning decides on must be the expert trajectory's next manoeuvre.
+
+A stated `stop` where the expert goes on (waits or moves) gets its own reason: stopping ends the episode, so it is the
+one disagreement that a policy trained on the text would turn into a failed episode.
+"""
 
 from __future__ import annotations
 
+from annotators.records import STOP
 from filters.base import Annotation, Filter, Measurement, NoOptions, register_filter
 from filters.rules import MISSING
 
@@ -9,7 +14,7 @@ from filters.rules import MISSING
 @register_filter
 class ExpertAgreementFilter(Filter):
     name = "expert_agreement"
-    reasons = ("decision_missing", "wrong_manoeuvre")
+    reasons = ("decision_missing", "premature_stop", "wrong_manoeuvre")
     Options = NoOptions
 
     def measure(self, annotation: Annotation) -> Measurement:
@@ -21,4 +26,6 @@ class ExpertAgreementFilter(Filter):
     def threshold(self, score: float, annotation: Annotation) -> str | None:
         if score == MISSING:
             return "decision_missing"
-        return None if score == 1.0 else "wrong_manoeuvre"
+        if score == 1.0:
+            return None
+        return "premature_stop" if annotation.parsed.decision == STOP else "wrong_manoeuvre"

@@ -5,7 +5,7 @@ Each bag is one episode. Camera frames (sensor_msgs Image rgb8/bgr8/mono8, or Co
 interpolated from nav_msgs Odometry at their header stamps; a frame becomes a step when the robot has moved
 `step_spacing` metres or turned `turn_step_deg` since the last step (the first and the last frame always do), the
 way the simulator's experts space their steps. Trajectory labels are the next `horizon` step poses of the path
-actually driven, in the robot frame (`sim.rollout.trajectory_labels`); the last step is the stop.
+actually driven, in the robot frame (`sim.geometry.trajectory_labels`); the last step is the stop.
 
 The episodes then go through the build itself (`navdata.build.build` with these episodes as its source): the same
 think selection, annotation, filters, memory, shards, card and manifest. Real logs have no simulator facts, so
@@ -41,8 +41,8 @@ from navdata.manifest import MANIFEST
 from navdata.plan import WorkUnit
 from navdata.recipe import Recipe, RecipeError, parse_recipe
 from navdata.think import NO_SIM_FACTS
+from sim.geometry import trajectory_labels, wrap
 from sim.records import Episode, GoalSpec, Pose, Step, StepFacts
-from sim.rollout import trajectory_labels, wrap
 
 IMAGE, COMPRESSED, ODOMETRY = "sensor_msgs/msg/Image", "sensor_msgs/msg/CompressedImage", "nav_msgs/msg/Odometry"
 RAW_ENCODINGS = ("rgb8", "bgr8", "mono8")

@@ -11,6 +11,8 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sim.geometry import wrap  # noqa: F401  (re-export: records and poses travel together)
+
 TASKS = ("objectnav", "ovon", "imagenav", "track")
 TASK_SPLITS = {
     "objectnav": ("",),
@@ -18,11 +20,6 @@ TASK_SPLITS = {
     "imagenav": ("",),
     "track": ("stt", "dt", "at"),
 }
-
-
-def wrap(angle):
-    """An angle (or array of angles) in radians, folded into [-pi, pi)."""
-    return (angle + math.pi) % (2 * math.pi) - math.pi
 
 
 @dataclass(frozen=True)

@@ -11,11 +11,14 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sim.geometry import to_robot_frame as to_robot_frame  # re-exported for the evaluator
+from sim.geometry import trajectory_labels, wrap
 from sim.layout import Layout, SceneConfig, generate_layout
-from sim.metrics import MAX_VIEW_FRACTION, MIN_VIEW_FRACTION
+from sim.metrics import MAX_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS
+from sim.nmpc import NMPCConfig, unicycle_step
 from sim.planning import Field, NavGrid, arc_lengths, resample, smooth_path
-from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepFacts, wrap
+from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepFacts
 from sim.tasks import FOLLOW_GAP, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
 from sim.world import World
 
@@ -38,6 +41,9 @@ class RolloutConfig:
     max_steps: int = 500
     max_track_steps: int = 300
     track_speed: float = 1.2  # the tracking expert's top speed, m/s
+    # share of the frame an object's (or person's) visible pixels must cover to be named as visible or to count as
+    # the goal in view: 1 % is about 160 px at 128x128, so a sliver at the frame's edge is not "the sofa"
+    visible_fraction: float = 0.01
 
     def __post_init__(self) -> None:
         if self.camera not in CAMERA_PRESETS:
@@ -55,6 +61,8 @@ class RolloutConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: must be a positive number, got {value}")
+        if not 0.0 < self.visible_fraction < MAX_VIEW_FRACTION:
+            raise ValueError(f"visible_fraction: must be within (0, {MAX_VIEW_FRACTION}), got {self.visible_fraction}")
         for name in ("max_steps", "max_track_steps"):
             if getattr(self, name) < 2:
                 raise ValueError(f"{name}: must be >= 2, got {getattr(self, name)}")
@@ -62,14 +70,6 @@ class RolloutConfig:
     @property
     def turn_step(self) -> float:
         return math.radians(self.turn_step_deg)
-
-
-def to_robot_frame(pose: Pose, points: np.ndarray) -> np.ndarray:
-    """World (x, y, yaw) rows into the frame of `pose`: x forward, y left, theta relative heading."""
-    c, s = math.cos(pose.yaw), math.sin(pose.yaw)
-    dx, dy = points[:, 0] - pose.x, points[:, 1] - pose.y
-    theta = wrap(points[:, 2] - pose.yaw)
-    return np.stack([c * dx + s * dy, -s * dx + c * dy, theta], axis=1).astype(np.float32)
 
 
 def scene_id(seed: int) -> str:
@@ -158,46 +158,66 @@ def plan_goal_poses(scene: Scene, start: Pose, instance_ids: tuple[str, ...], cf
     return poses
 
 
-def track_expert_poses(spec: EpisodeSpec, cfg: RolloutConfig) -> list[Pose]:
-    """Follow the target's own route, FOLLOW_GAP metres of arc behind it, turning to face it."""
+FOLLOW_LOOKAHEAD = 0.45  # metres of route ahead of the robot that its heading aims at (pure pursuit)
+FOLLOW_GAIN = 1.0  # 1/s: how fast a gap error along the route becomes speed
+TURN_GAIN = 3.0  # 1/s: heading error to yaw rate
+TURN_IN_PLACE_DEG = 60.0  # with a larger heading error the robot stops and turns first
+
+
+def _rate_limited(current: float, wanted: float, bound: float, rate: float, dt: float) -> float:
+    return float(np.clip(np.clip(wanted, current - rate * dt, current + rate * dt), -bound, bound))
+
+
+def track_expert_poses(spec: EpisodeSpec, cfg: RolloutConfig, limits: NMPCConfig | None = None) -> list[Pose]:
+    """Follow the target's route FOLLOW_GAP metres of arc behind it, driven as a unicycle.
+
+    The motion is integrated at the NMPC's control period under its speed, yaw-rate and acceleration limits (the
+    evaluator's tracking controller: top speed `track_speed`), so every label is a motion the controller can
+    follow: heading along the direction of travel, turning in place when the route turns sharply, and facing the
+    target while waiting for it.
+    """
+    limits = limits or NMPCConfig(v_max=cfg.track_speed)
     route = spec.follow_route
     assert route is not None
     s_route = arc_lengths(route)
     target = spec.people[0].path
-    max_turn = 2 * cfg.turn_step
+    ticks = max(1, round(cfg.step_dt / limits.dt))
+    dt = cfg.step_dt / ticks
 
     def at(arc: float) -> tuple[float, float]:
         return float(np.interp(arc, s_route, route[:, 0])), float(np.interp(arc, s_route, route[:, 1]))
 
-    poses = [spec.start]
-    s = 0.0
+    pose, v, w, s = spec.start, 0.0, 0.0, 0.0
+    poses = [pose]
     for k in range(1, len(target)):
-        s_target = spec.follow_offset + target[k, 3]
-        advance = float(np.clip(s_target - FOLLOW_GAP - s, 0.0, cfg.track_speed * cfg.step_dt))
-        # on a tight corner 2 m of route can be a short straight line: never close in below MIN_FOLLOW_DISTANCE
-        while advance > 0.01:
-            x, y = at(s + advance)
-            if math.hypot(target[k, 0] - x, target[k, 1] - y) >= MIN_FOLLOW_DISTANCE:
-                break
-            advance /= 2
-        else:
-            advance = 0.0
-        s += advance
-        x, y = at(s)
-        face = math.atan2(target[k, 1] - y, target[k, 0] - x)
-        yaw = poses[-1].yaw + float(np.clip(wrap(face - poses[-1].yaw), -max_turn, max_turn))
-        poses.append(Pose(x, y, wrap(yaw)))
+        for j in range(ticks):
+            f = j / ticks  # the target moves linearly between its per-step positions
+            tx, ty = (1 - f) * target[k - 1, :2] + f * target[k, :2]
+            s_target = spec.follow_offset + (1 - f) * target[k - 1, 3] + f * target[k, 3]
+            v_target = (target[k, 3] - target[k - 1, 3]) / cfg.step_dt
+            near = np.flatnonzero(np.abs(s_route - s) < 1.0)
+            s = max(s, float(s_route[near[np.argmin(np.hypot(route[near, 0] - pose.x, route[near, 1] - pose.y))]]))
+            gap = s_target - FOLLOW_GAP - s
+            too_close = math.hypot(tx - pose.x, ty - pose.y) < MIN_FOLLOW_DISTANCE + 0.1
+            wanted_v = 0.0 if too_close else float(np.clip(v_target + FOLLOW_GAIN * gap, 0.0, limits.v_max))
+            if wanted_v > 0.05 or v > 0.05:
+                ax, ay = at(min(s + FOLLOW_LOOKAHEAD, s_target - MIN_FOLLOW_DISTANCE))
+                heading = math.atan2(ay - pose.y, ax - pose.x) if math.hypot(ax - pose.x, ay - pose.y) > 0.05 \
+                    else pose.yaw
+            else:  # waiting: turn to face the target
+                heading = math.atan2(ty - pose.y, tx - pose.x)
+            err = float(wrap(heading - pose.yaw))
+            if abs(err) > math.radians(TURN_IN_PLACE_DEG):
+                wanted_v = 0.0
+            else:
+                wanted_v *= math.cos(err) ** 2
+            # aim for a yaw rate the robot can still brake from before the heading error is gone
+            wanted_w = math.copysign(min(TURN_GAIN * abs(err), math.sqrt(2 * limits.alpha_max * abs(err))), err)
+            v = max(0.0, _rate_limited(v, wanted_v, limits.v_max, limits.a_max, dt))
+            w = _rate_limited(w, wanted_w, limits.w_max, limits.alpha_max, dt)
+            pose = unicycle_step(pose, v, w, dt)
+        poses.append(Pose(round(pose.x, 5), round(pose.y, 5), round(pose.yaw, 5)))
     return poses
-
-
-def trajectory_labels(poses: list[Pose], horizon: int) -> list[np.ndarray]:
-    """Per step, the next `horizon` poses in that step's robot frame, padded with the final pose."""
-    arr = np.array([p.as_tuple() for p in poses])
-    labels = []
-    for t, pose in enumerate(poses):
-        idx = np.minimum(np.arange(t + 1, t + 1 + horizon), len(poses) - 1)
-        labels.append(to_robot_frame(pose, arr[idx]))
-    return labels
 
 
 def stage_people(world: World, spec: EpisodeSpec) -> None:
@@ -234,7 +254,7 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
     for k, pose in enumerate(poses):
         place_people(world, spec, k)
         rgb, depth, seg = world.render(pose, depth=cfg.depth)
-        visible = world.visible(pose, seg)
+        visible = world.visible(pose, seg, cfg.visible_fraction)
         room = scene.layout.room_at(pose.x, pose.y)
         room_id = room.room_id if room else "outside"
         if room_id not in visited:
@@ -243,7 +263,7 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
             tx, ty = spec.people[0].path[min(k, len(spec.people[0].path) - 1), :2]
             goal_distance = math.hypot(tx - pose.x, ty - pose.y)
             frac = world.pixel_fractions(seg).get(n_objects, 0.0)
-            goal_visible = MIN_VIEW_FRACTION < frac < MAX_VIEW_FRACTION
+            goal_visible = cfg.visible_fraction <= frac < MAX_VIEW_FRACTION
             others = [math.hypot(p.path[min(k, len(p.path) - 1), 0] - pose.x,
                                  p.path[min(k, len(p.path) - 1), 1] - pose.y) for p in spec.people[1:]]
             distractor = min(others, default=math.inf)

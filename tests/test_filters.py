@@ -4,13 +4,14 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 import pytest
 from synthetic_episodes import make_episode, trajectory
 
 from annotators import build_annotator
 from annotators.parse import parse_response
 from annotators.privileged import PrivilegedOptions
-from annotators.records import STOP, TURN_LEFT, AnnotationResponse, expert_manoeuvre, named_categories
+from annotators.records import STOP, TURN_LEFT, WAIT, AnnotationResponse, expert_manoeuvre, named_categories
 from filters import Annotation, build_filter, filter_class, filter_names
 from filters.rules import LengthOptions
 from navdata.recipe import ThinkSpec
@@ -74,6 +75,8 @@ def test_good_annotation_passes_every_filter(chair_in_view: Annotation) -> None:
         (GOOD.replace("Goal: visible.", "Goal: not visible."), "goal_contradiction"),
         (GOOD.replace("Goal: visible. ", ""), "goal_status_missing"),
         (GOOD.replace("Decision: forward.", "Decision: turn left."), "wrong_manoeuvre"),
+        (GOOD.replace("Decision: forward.", "Decision: wait."), "wrong_manoeuvre"),
+        (GOOD.replace("Decision: forward.", "Decision: stop."), "premature_stop"),
         (GOOD.replace("Decision: forward.", "I will go on."), "decision_missing"),
     ],
 )
@@ -107,7 +110,21 @@ def test_expert_manoeuvre_from_the_trajectory() -> None:
     assert expert_manoeuvre(trajectory(60.0), stop=False) == TURN_LEFT
     assert expert_manoeuvre(trajectory(-60.0), stop=False) == "turn right"
     assert expert_manoeuvre(trajectory(0.0), stop=True) == STOP
-    assert expert_manoeuvre(trajectory(0.0)[:0], stop=False) == STOP
+    # standing still mid-episode is waiting; only the step that ends the episode stops
+    assert expert_manoeuvre(trajectory(0.0)[:0], stop=False) == WAIT
+    assert expert_manoeuvre(np.zeros((8, 3), np.float32), stop=False) == WAIT
+    assert expert_manoeuvre(np.zeros((8, 3), np.float32), stop=True) == STOP
+    assert expert_manoeuvre(np.array([[0.0, 0.0, 0.5], [0.0, 0.0, 1.0]], np.float32), stop=False) == TURN_LEFT
+
+
+def test_a_turn_label_never_contradicts_where_the_trajectory_goes() -> None:
+    """Heading one way while ending up on the other side (a swerve) is labelled by the side the robot goes to."""
+    swerve_right = np.array([[0.3, -0.05, 0.1], [0.6, -0.2, 0.4]], np.float32)  # heading left, moving right
+    swerve_left = np.array([[0.3, 0.05, -0.1], [0.6, 0.2, -0.4]], np.float32)
+    assert expert_manoeuvre(swerve_right, stop=False) == "turn right"
+    assert expert_manoeuvre(swerve_left, stop=False) == TURN_LEFT
+    drift = np.array([[0.3, 0.0, 0.0], [0.6, 0.15, 0.0]], np.float32)  # straight heading, ends 15 cm left
+    assert expert_manoeuvre(drift, stop=False) == TURN_LEFT
 
 
 def test_privileged_annotations_pass_and_memory_accumulates() -> None:

@@ -310,3 +310,66 @@ def test_camera_preset_height_and_field_of_view(rolled, preset: str) -> None:
         for yaw in (0.0, math.pi / 2, math.pi, -math.pi / 2):
             _, depth, _ = world.render(Pose(x, y, yaw), depth=True, segmentation=False)
             assert float(depth[row, RES // 2]) == pytest.approx(expected, rel=0.03), (preset, yaw)
+
+
+def _segment_distance(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
+    """Distance of each point (N, 2) to a polyline (M, 2)."""
+    a, b = polyline[:-1], polyline[1:]
+    ab = b - a
+    t = np.clip(((points[:, None, :] - a) * ab).sum(-1) / np.maximum((ab * ab).sum(-1), 1e-12), 0.0, 1.0)
+    nearest = a + t[..., None] * ab
+    return np.linalg.norm(points[:, None, :] - nearest, axis=-1).min(axis=1)
+
+
+def test_nmpc_follows_every_tracking_label_within_ten_centimetres(rolled) -> None:
+    """The labels are motions the evaluator's controller (same limits) can drive: cross-track error < 0.10 m."""
+    from sim.nmpc import NMPCConfig, TrajectoryExecutor, UnicycleNMPC
+
+    _, episodes = rolled
+    worst = 0.0
+    for ep in episodes["track"]:
+        executor = TrajectoryExecutor(UnicycleNMPC(NMPCConfig(v_max=CFG.track_speed)))
+        for s in ep.steps[:-1]:
+            driven = executor.execute(s.pose, s.trajectory, CFG.step_dt, CFG.step_dt)
+            c, sn = math.cos(s.pose.yaw), math.sin(s.pose.yaw)
+            label = np.vstack([[0.0, 0.0], s.trajectory[:, :2].astype(float)])
+            world = np.column_stack([s.pose.x + c * label[:, 0] - sn * label[:, 1],
+                                     s.pose.y + sn * label[:, 0] + c * label[:, 1]])
+            error = _segment_distance(np.array([(p.x, p.y) for p in driven]), world)
+            worst = max(worst, float(error.max()))
+    assert worst < 0.10, f"NMPC strays {worst:.3f} m from a tracking label"
+
+
+def test_tracking_labels_are_unicycle_motion_and_their_manoeuvres_agree(rolled) -> None:
+    """Heading along the direction of travel, no waypoint sideways-behind the robot, turn words that match."""
+    from sim.geometry import TURN_LEFT, TURN_RIGHT, expert_manoeuvre
+
+    _, episodes = rolled
+    slips = []
+    for ep in episodes["track"]:
+        for a, b in zip(ep.steps, ep.steps[1:], strict=False):
+            if math.hypot(b.pose.x - a.pose.x, b.pose.y - a.pose.y) > 0.05:
+                mid = a.pose.yaw + _wrap(b.pose.yaw - a.pose.yaw) / 2
+                slips.append(abs(math.degrees(_wrap(math.atan2(b.pose.y - a.pose.y, b.pose.x - a.pose.x) - mid))))
+        for s in ep.steps:
+            assert s.trajectory[0, 0] >= -1e-4, (ep.episode_id, s.index, s.trajectory[0])
+            manoeuvre = expert_manoeuvre(s.trajectory, s.stop)
+            side = float(s.trajectory[1, 1])
+            assert not (manoeuvre == TURN_LEFT and side < -0.1), (ep.episode_id, s.index)
+            assert not (manoeuvre == TURN_RIGHT and side > 0.1), (ep.episode_id, s.index)
+    assert slips and np.median(slips) < 5.0 and max(slips) < 30.0, (np.median(slips), max(slips))
+
+
+def test_stop_is_only_the_last_manoeuvre_and_standing_still_is_waiting(rolled) -> None:
+    from sim.geometry import STOP, WAIT, expert_manoeuvre
+
+    _, episodes = rolled
+    waits = 0
+    for ep in _all(episodes):
+        manoeuvres = [expert_manoeuvre(s.trajectory, s.stop) for s in ep.steps]
+        assert manoeuvres[-1] == STOP and STOP not in manoeuvres[:-1], ep.episode_id
+        for s, m in zip(ep.steps, manoeuvres, strict=True):
+            if m == WAIT:
+                waits += 1
+                assert np.abs(s.trajectory[:2, :2]).max() < 0.05, (ep.episode_id, s.index)
+    assert waits > 0  # the tracking target pauses at the end of its route: the expert waits for it
