@@ -5,8 +5,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass, field
-from typing import Protocol
+from dataclasses import asdict, dataclass
 
 import numpy as np
 
@@ -23,6 +22,8 @@ from sim.metrics import (
 )
 from sim.nmpc import NMPCConfig, TrajectoryExecutor, UnicycleNMPC
 from sim.planning import arc_lengths, resample
+from sim.policy import POLICIES as POLICIES  # re-exported: the registry with expert and random in it
+from sim.policy import Action, EpisodeContext, Observation, Policy, register_policy
 from sim.records import TASKS, Pose
 from sim.rollout import (
     RolloutConfig,
@@ -39,38 +40,6 @@ from sim.tasks import FOLLOW_GAP, EpisodeSpec, EpisodeUnavailable
 EPISODES_PER_SCENE = 4
 OFF_ROUTE = 0.25  # metres from the target's route beyond which the tracking expert replans a way back
 EVAL_SCENE_BASE = 900_000  # evaluation apartments; keep build recipes' scene seeds below this
-
-
-@dataclass
-class Observation:
-    step: int
-    timestamp: float
-    rgb: np.ndarray
-
-
-@dataclass
-class Action:
-    trajectory: np.ndarray  # (n, 3) waypoints (x, y, theta) in the robot frame, one per step_dt
-    stop: bool = False
-
-
-@dataclass
-class EpisodeContext:
-    """What a policy is told at the start of an episode. `privileged` is for the expert only."""
-
-    task: str
-    instruction: str
-    step_dt: float
-    goal_image: np.ndarray | None = None
-    privileged: dict = field(default_factory=dict)
-
-
-class Policy(Protocol):
-    name: str
-
-    def reset(self, context: EpisodeContext) -> None: ...
-
-    def act(self, observations: Sequence[Observation], instruction: str) -> Action: ...
 
 
 class ExpertPolicy:
@@ -168,10 +137,8 @@ class RandomPolicy:
         return Action(np.array(pts, np.float32))
 
 
-POLICIES: dict[str, Callable[[RolloutConfig, int], Policy]] = {
-    "expert": lambda cfg, seed: ExpertPolicy(cfg),
-    "random": lambda cfg, seed: RandomPolicy(cfg, seed),
-}
+register_policy("expert", lambda cfg, seed, **options: ExpertPolicy(cfg))
+register_policy("random", lambda cfg, seed, **options: RandomPolicy(cfg, seed))
 
 
 def _pushes_in(scene: Scene, here: Pose, there: Pose) -> bool:

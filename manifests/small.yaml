@@ -1,0 +1,35 @@
+# A build sized for training the compact VLA on CPU (trainers/, README "Training a compact VLA"): all four tasks,
+# apartments drawn like the evaluation ones (3-8 rooms; scene seeds below 900000), 128 px frames, which is the
+# size the compact preset is trained and evaluated at. About 25k steps; builds in well under 20 minutes on 2 cores.
+name: nav-adacot-small
+seed: 20251216
+scenes:
+  count: 64
+  seed: 1000
+  min_rooms: 3
+  max_rooms: 8
+episodes_per_scene: 14
+tasks:
+  objectnav: {share: 0.35}
+  ovon: {share: 0.15}
+  imagenav: {share: 0.20}
+  track: {share: 0.30}
+camera: {preset: habitat, width: 128, height: 128}
+trajectory: {step_spacing: 0.25, turn_step_deg: 30.0, horizon: 8}
+think:
+  target_ratio: 0.16
+  fill_to_target: true
+  triggers: [episode_start, stop, goal_first_visible, branch, new_room, revisit, doorway, target_occluded,
+             distractor_close]
+annotator: {name: privileged}
+filters:
+  - format
+  - {name: think_length, options: {min_chars: 60, max_chars: 1500}}
+  - {name: summary_length, options: {min_chars: 20, max_chars: 400}}
+  - grounding
+  - goal_consistency
+  - expert_agreement
+memory: {max_entries: 6}
+splits: {train: 0.9, val: 0.05, test: 0.05}
+shards: {max_rows: 2000, row_group_rows: 128, jpeg_quality: 90}
+work: {episodes_per_unit: 7, annotation_batch: 7}

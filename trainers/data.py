@@ -1,0 +1,355 @@
+"""Training samples from published shards, read through Hugging Face `datasets` by the dataset card's column names
+(never through navdata's code): `navdata build` outputs (step rows, plus the `episodes` config for imagenav goal
+photos) and `navdata mix` outputs (nav and video-QA rows in one schema).
+
+Each sample carries its history from the same episode (or clip) by dynamic-FPS sampling, the instruction and memory
+text, the target text and, for nav rows, the trajectory and stop. JPEG decoding runs in the loader workers, which
+hand over uint8 frames (or a frozen encoder's cached features); normalisation happens after batching.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+from collections.abc import Iterator, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import cv2
+import numpy as np
+import torch
+from datasets import Image, List, load_dataset
+from torch.utils.data import Dataset, Sampler
+
+from trainers.config import HistoryConfig, TrainConfig
+from trainers.tokenizer import ACTION, BOS, EOS, FRAME, GOAL, INSTRUCTION, MEMORY, THINK_OFF, encode, special_ids
+
+MAX_INSTRUCTION_TOKENS = 48
+_STEP_META = ("episode_id", "step", "timestamp", "task", "instruction", "memory", "target_text", "trajectory", "stop")
+_MIX_META = ("kind", "prompt", "frame_timestamps", "memory", "target_text", "trajectory", "stop")
+_REASONING = re.compile(r"^<think_on>(<think>.*?</think>)?(<summary>.*?</summary>)?", re.S)
+
+
+@dataclass(frozen=True)
+class FrameRef:
+    """One JPEG in a source: a step's frame (`step`, row), a goal photo (`goal`, episode row) or frame `sub` of a
+    mix row (`mix`, row)."""
+
+    source: int
+    kind: str
+    row: int
+    sub: int = 0
+
+    def key(self) -> str:
+        return f"{self.source}/{self.kind}/{self.row}/{self.sub}"
+
+
+@dataclass
+class SampleSpec:
+    kind: str  # nav | videoqa
+    instruction: str
+    memory: str
+    target_text: str
+    frames: list[FrameRef]  # history oldest first, the current frame last
+    ages: list[float]  # seconds before the current frame
+    goal: FrameRef | None
+    trajectory: np.ndarray | None
+    stop: bool
+
+
+def dynamic_fps(timestamps: Sequence[float], current: int, cfg: HistoryConfig) -> list[int]:
+    """History frames kept before `current` (oldest first): walking back in time, a frame is kept when it lies at
+    least 1 / f_s(age) seconds before the last kept one, f_s = f_max * exp(-age / stability): dense for recent
+    frames, sparse for old ones, at most `max_frames`."""
+    now, kept, last = timestamps[current], [], timestamps[current]
+    for i in range(current - 1, -1, -1):
+        if len(kept) >= cfg.max_frames:
+            break
+        age = now - timestamps[i]
+        if last - timestamps[i] >= 1.0 / (cfg.f_max * math.exp(-age / cfg.stability)) - 1e-6:
+            kept.append(i)
+            last = timestamps[i]
+    return kept[::-1]
+
+
+def history_side(age: float, cfg: HistoryConfig) -> int:
+    """Token-grid side of a history frame: time-based grid pooling, coarser with age."""
+    return max(1, round(cfg.grid * math.exp(-age / cfg.pool_decay)))
+
+
+def format_memory(entries: Sequence[tuple[int, str]]) -> str:
+    """Linguistic memory as the shards write it: `[step k] summary` entries, oldest first."""
+    return " ".join(f"[step {k}] {text}" for k, text in entries)
+
+
+def _manifest(path: Path) -> dict[str, Any]:
+    try:
+        return json.loads((path / "manifest.json").read_text())
+    except FileNotFoundError:
+        raise ValueError(f"--data {path}: no manifest.json (not a navdata build or mix output)") from None
+    except json.JSONDecodeError:
+        raise ValueError(f"--data {path}: manifest.json is not valid JSON") from None
+
+
+class Source:
+    """One published dataset directory: a build (steps + episodes) or a mix."""
+
+    def __init__(self, index: int, path: str | Path, cache_dir: str | Path | None = None, split: str = "train"):
+        self.index, self.path = index, Path(path)
+        if not (self.path / "data").is_dir():
+            raise ValueError(f"--data {path}: no data/ folder of parquet shards")
+        manifest = _manifest(self.path)
+        self.provenance = {"path": str(self.path), "content_hash": manifest.get("content_hash", ""),
+                           "recipe_hash": manifest.get("recipe_hash") or manifest.get("mix_hash", "")}
+        cache = None if cache_dir is None else str(cache_dir)
+        try:
+            table = load_dataset(str(self.path), split=split, cache_dir=cache)
+        except ValueError as error:  # e.g. no such split
+            raise ValueError(f"--data {path}: {error}") from None
+        self.is_mix = "kind" in table.column_names
+        wanted = _MIX_META if self.is_mix else _STEP_META
+        missing = [c for c in (*wanted, "frames" if self.is_mix else "image") if c not in table.column_names]
+        if missing:
+            raise ValueError(f"--data {path}: shards lack columns {', '.join(missing)}")
+        self.meta = table.select_columns(list(wanted)).to_pandas()
+        if self.is_mix:
+            self.images = table.select_columns(["frames"]).cast_column("frames", List(Image(decode=False)))
+            self.goals, self.goal_of = None, {}
+        else:
+            self.images = table.select_columns(["image"]).cast_column("image", Image(decode=False))
+            self._index_episodes(split, cache)
+
+    def _index_episodes(self, split: str, cache: str | None) -> None:
+        """Rows of each episode in step order, and the goal photo row of each imagenav episode."""
+        order = self.meta.sort_values(["episode_id", "step"], kind="stable")
+        self.episode_rows: dict[str, np.ndarray] = {
+            eid: group.index.to_numpy() for eid, group in order.groupby("episode_id", sort=False)}
+        self.position = np.empty(len(self.meta), np.int64)
+        for rows in self.episode_rows.values():
+            self.position[rows] = np.arange(len(rows))
+        self.goals, self.goal_of = None, {}
+        if (self.path / "episodes").is_dir():
+            episodes = load_dataset(str(self.path), "episodes", split=split, cache_dir=cache)
+            self.goals = episodes.select_columns(["goal_image"]).cast_column("goal_image", Image(decode=False))
+            present = [g is not None for g in self.goals["goal_image"]]
+            self.goal_of = {eid: i for i, (eid, ok) in enumerate(zip(episodes["episode_id"], present, strict=True))
+                            if ok}
+
+    def __len__(self) -> int:
+        return len(self.meta)
+
+    def frame_refs(self) -> list[FrameRef]:
+        """Every JPEG this source holds, for the feature cache."""
+        if self.is_mix:
+            return [FrameRef(self.index, "mix", r, k) for r, ts in enumerate(self.meta["frame_timestamps"])
+                    for k in range(len(ts))]
+        steps = [FrameRef(self.index, "step", r) for r in range(len(self))]
+        return steps + [FrameRef(self.index, "goal", g) for g in sorted(self.goal_of.values())]
+
+    def jpeg(self, ref: FrameRef) -> bytes:
+        if ref.kind == "step":
+            return self.images[ref.row]["image"]["bytes"]
+        if ref.kind == "goal":
+            return self.goals[ref.row]["goal_image"]["bytes"]
+        return self.images[ref.row]["frames"][ref.sub]["bytes"]
+
+    def spec(self, row: int, history: HistoryConfig) -> SampleSpec:
+        m = self.meta.iloc[row]
+        trajectory = None if m["trajectory"] is None or len(m["trajectory"]) == 0 else np.stack(m["trajectory"])
+        if self.is_mix:
+            ts = list(m["frame_timestamps"])
+            if not ts:
+                raise ValueError(f"--data {self.path}: row {row} has no frames")
+            keep = [*dynamic_fps(ts, len(ts) - 1, history), len(ts) - 1]
+            return SampleSpec(m["kind"], m["prompt"], m["memory"] or "", m["target_text"],
+                              [FrameRef(self.index, "mix", row, k) for k in keep], [ts[-1] - ts[k] for k in keep],
+                              None, trajectory if m["kind"] == "nav" else None, bool(m["stop"]))
+        rows = self.episode_rows[m["episode_id"]][: self.position[row] + 1]  # this episode only, up to now
+        ts = self.meta["timestamp"].to_numpy()[rows]
+        keep = [*dynamic_fps(ts, len(rows) - 1, history), len(rows) - 1]
+        goal_row = self.goal_of.get(m["episode_id"]) if m["task"] == "imagenav" else None
+        return SampleSpec("nav", m["instruction"], m["memory"], m["target_text"],
+                          [FrameRef(self.index, "step", int(rows[k])) for k in keep],
+                          [float(ts[-1] - ts[k]) for k in keep],
+                          None if goal_row is None else FrameRef(self.index, "goal", goal_row), trajectory,
+                          bool(m["stop"]))
+
+
+def decode_jpeg(data: bytes, size: int) -> np.ndarray:
+    """RGB uint8 (size, size, 3)."""
+    bgr = cv2.imdecode(np.frombuffer(data, np.uint8), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError("a frame is not a decodable JPEG")
+    if bgr.shape[:2] != (size, size):
+        bgr = cv2.resize(bgr, (size, size), interpolation=cv2.INTER_AREA)
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def strip_reasoning(target: str, kind: str) -> str:
+    """The no-CoT ablation's target: nav rows become `<think_off>`, QA rows keep their answer."""
+    if kind == "nav":
+        return THINK_OFF
+    return _REASONING.sub(THINK_OFF, target) if target.startswith("<think_on>") else target
+
+
+class PromptBuilder:
+    """Token ids of the prompt and target parts, shared by training and the closed-loop policy."""
+
+    def __init__(self, tokenizer: Any, cfg: TrainConfig):
+        self.tokenizer, self.cfg = tokenizer, cfg
+        self.ids = special_ids(tokenizer)
+
+    def prompt(self, instruction: str, memory: str) -> list[int]:
+        ids = self.ids
+        text = encode(self.tokenizer, instruction)[:MAX_INSTRUCTION_TOKENS]
+        mem = encode(self.tokenizer, memory)[-self.cfg.model.max_memory_tokens:] if self.cfg.use_memory else []
+        return [ids[BOS], ids[INSTRUCTION], *text, ids[MEMORY], *mem]
+
+    def target(self, target_text: str, kind: str, budget: int) -> list[int]:
+        """The target tokens, then `<action>` (nav) or `<eos>` (QA), cut to `budget` tokens."""
+        if not self.cfg.use_think:
+            target_text = strip_reasoning(target_text, kind)
+        end = self.ids[ACTION] if kind == "nav" else self.ids[EOS]
+        body = encode(self.tokenizer, target_text)[: max(1, budget - 1)]
+        return [*body, end]
+
+    def visual_tokens(self, ages: Sequence[float], goal: bool, full_side: int) -> int:
+        """Visual positions in the sequence: one indicator plus the pooled grid per frame, the goal photo at full
+        resolution after its `<goal>` token, the current frame (age 0, last) at full resolution."""
+        history = sum(1 + history_side(a, self.cfg.history) ** 2 for a in ages[:-1])
+        return history + 1 + full_side**2 + ((1 + full_side**2) if goal else 0)
+
+    def layout_ids(self) -> tuple[int, int]:
+        return self.ids[GOAL], self.ids[FRAME]
+
+
+class NavDataset(Dataset):
+    """Map-style dataset over one or more sources. Items are dicts of token ids, visual inputs (uint8 frames or
+    cached features) with their ages, and the action labels."""
+
+    def __init__(self, sources: Sequence[Source], cfg: TrainConfig, tokenizer: Any, full_side: int,
+                 features: FeatureCache | None = None):
+        self.sources, self.cfg, self.full_side, self.features = list(sources), cfg, full_side, features
+        self.prompts = PromptBuilder(tokenizer, cfg)
+        self.items = [(s.index, r) for s in self.sources for r in range(len(s))]
+
+    def __len__(self) -> int:
+        return len(self.items)
+
+    def __getitem__(self, i: int) -> dict[str, Any]:
+        source_index, row = self.items[i]
+        source = self.sources[source_index]
+        spec = source.spec(row, self.cfg.history)
+        memory = spec.memory if self.cfg.use_memory else ""
+        prompt = self.prompts.prompt(spec.instruction, memory)
+        visual = self.prompts.visual_tokens(spec.ages, spec.goal is not None, self.full_side)
+        target = self.prompts.target(spec.target_text, spec.kind, self.cfg.model.max_length - len(prompt) - visual)
+        refs = ([spec.goal] if spec.goal else []) + spec.frames
+        if self.features is not None:
+            pixels = torch.from_numpy(self.features.lookup(refs))
+        else:
+            size = self.cfg.model.image_size
+            pixels = torch.from_numpy(np.stack([decode_jpeg(source.jpeg(r), size) for r in refs]))
+        has_action = spec.trajectory is not None
+        traj = np.zeros((self.cfg.model.horizon, 3), np.float32)
+        if has_action:
+            n = min(len(spec.trajectory), self.cfg.model.horizon)
+            traj[:n] = spec.trajectory[:n]
+            traj[n:] = spec.trajectory[n - 1] if n else 0.0  # a short label holds its last waypoint
+        return {"prompt_ids": prompt, "target_ids": target, "visual": pixels, "ages": spec.ages,
+                "has_goal": spec.goal is not None, "trajectory": torch.from_numpy(traj),
+                "stop": float(spec.stop), "has_action": has_action}
+
+
+def collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """Lists for the variable parts; the visual inputs of the whole batch in one tensor (split by `counts`)."""
+    return {"prompt_ids": [it["prompt_ids"] for it in items], "target_ids": [it["target_ids"] for it in items],
+            "visual": torch.cat([it["visual"] for it in items]), "counts": [len(it["visual"]) for it in items],
+            "ages": [it["ages"] for it in items], "has_goal": [it["has_goal"] for it in items],
+            "trajectory": torch.stack([it["trajectory"] for it in items]),
+            "stop": torch.tensor([it["stop"] for it in items]),
+            "has_action": torch.tensor([it["has_action"] for it in items])}
+
+
+class ResumableSampler(Sampler[int]):
+    """Endless seeded shuffling, epoch after epoch (permutation e from (seed, e)), this rank's share only
+    (every world_size-th index, the permutation padded by wrapping so ranks get equal counts). `start` skips the
+    samples this rank already consumed, so a resumed run sees exactly the samples it would have seen."""
+
+    def __init__(self, size: int, seed: int, rank: int = 0, world_size: int = 1, start: int = 0):
+        if size < 1:
+            raise ValueError("no training samples")
+        self.size, self.seed, self.rank, self.world_size, self.start = size, seed, rank, world_size, start
+        self.per_rank = math.ceil(size / world_size)
+
+    def _epoch(self, epoch: int) -> np.ndarray:
+        perm = np.random.default_rng([self.seed, epoch]).permutation(self.size)
+        perm = np.resize(perm, self.per_rank * self.world_size)
+        return perm[self.rank:: self.world_size]
+
+    def __iter__(self) -> Iterator[int]:
+        epoch, pos = divmod(self.start, self.per_rank)
+        while True:
+            for i in self._epoch(epoch)[pos:]:
+                yield int(i)
+            epoch, pos = epoch + 1, 0
+
+    def __len__(self) -> int:
+        return self.per_rank
+
+
+class FeatureCache:
+    """Frozen-encoder features of every frame, computed once and kept beside the run: a float16 memmap
+    (frames, C, h, w) and the frame keys in row order."""
+
+    def __init__(self, folder: Path):
+        self.folder = folder
+        keys = json.loads((folder / "keys.json").read_text())
+        self.row = {k: i for i, k in enumerate(keys)}
+        self.array = np.load(folder / "features.npy", mmap_mode="r")
+
+    def lookup(self, refs: Sequence[FrameRef]) -> np.ndarray:
+        return np.stack([np.asarray(self.array[self.row[r.key()]], np.float32) for r in refs])
+
+
+class _Frames(Dataset):
+    def __init__(self, sources: Sequence[Source], refs: Sequence[FrameRef], size: int):
+        self.sources, self.refs, self.size = sources, refs, size
+
+    def __len__(self) -> int:
+        return len(self.refs)
+
+    def __getitem__(self, i: int) -> torch.Tensor:
+        ref = self.refs[i]
+        return torch.from_numpy(decode_jpeg(self.sources[ref.source].jpeg(ref), self.size))
+
+
+def build_feature_cache(folder: Path, sources: Sequence[Source], encoder: torch.nn.Module, size: int,
+                        workers: int, progress: bool = True) -> FeatureCache:
+    """Encode every frame of `sources` once (JPEG decoding in `workers` loader processes); reuse a finished cache.
+    The folder name should fingerprint the data and encoder, so a stale cache is never read."""
+    from tqdm import tqdm
+
+    if (folder / "keys.json").is_file():
+        return FeatureCache(folder)
+    folder.mkdir(parents=True, exist_ok=True)
+    refs = [r for s in sources for r in s.frame_refs()]
+    loader = torch.utils.data.DataLoader(_Frames(sources, refs, size), batch_size=64, num_workers=workers)
+    tmp = folder / "features.tmp.npy"
+    out = None
+    done = 0
+    with torch.no_grad():
+        for batch in tqdm(loader, desc="caching frame features", unit="batch", disable=not progress):
+            feats = encoder(batch).numpy().astype(np.float16)
+            if out is None:
+                out = np.lib.format.open_memmap(tmp, mode="w+", dtype=np.float16, shape=(len(refs), *feats.shape[1:]))
+            out[done: done + len(feats)] = feats
+            done += len(feats)
+    out.flush()
+    del out
+    tmp.replace(folder / "features.npy")
+    (folder / "keys.tmp.json").write_text(json.dumps([r.key() for r in refs]))
+    (folder / "keys.tmp.json").replace(folder / "keys.json")  # written last: marks the cache complete
+    return FeatureCache(folder)
