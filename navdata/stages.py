@@ -19,7 +19,7 @@ from annotators.records import AnnotationRequest, expert_manoeuvre
 from filters import Annotation, Filter, Verdict
 from navdata.recipe import ThinkSpec
 from navdata.records import EpisodeSamples, StepSample, sample_id_of
-from navdata.think import NO_SIM_FACTS, select_think_steps
+from navdata.think import NO_SIM_FACTS, ThinkBudget, select_think_steps
 from sim.records import Episode
 
 
@@ -88,17 +88,22 @@ class ThinkSelection:
 
     def __init__(self, spec: ThinkSpec, seed: int) -> None:
         self.spec, self.seed = spec, seed
+        self.budget = ThinkBudget(spec.target_ratio)  # one account per block, i.e. per work unit
         self.counters = Counters()
 
     def run(self, episodes: Iterable[EpisodeSamples]) -> Iterator[EpisodeSamples]:
         for item in episodes:
             episode = item.episode
             choices = select_think_steps(episode.steps, episode.task, episode.episode_id, self.spec, self.seed,
-                                         sim_facts=episode.info.get("facts") != NO_SIM_FACTS)
+                                         sim_facts=episode.info.get("facts") != NO_SIM_FACTS, budget=self.budget)
+            # the per-episode think ratio's distribution, in 5-point bins (the manifest sums them over units)
+            low = min(19, int(20 * sum(c.selected for c in choices) / len(choices))) * 5
+            self.counters.extra[f"episode_ratio_{low:02d}_{low + 5:02d}"] += 1
             for sample, choice in zip(item.samples, choices, strict=True):
                 sample.think, sample.triggers = choice.selected, choice.triggers
                 self.counters.extra["selected"] += choice.selected
                 self.counters.extra.update(f"trigger_{t}" for t in choice.triggers)
+                self.counters.extra.update(f"fired_{t}" for t in choice.fired)
             self.counters.forward(len(item.samples))
             yield item
 

@@ -15,7 +15,9 @@ from scipy import ndimage
 from scipy.sparse import csr_matrix
 from scipy.sparse.csgraph import dijkstra
 
+from sim.geometry import wrap
 from sim.layout import GRID_RESOLUTION, Layout, Rect, rasterize
+from sim.records import Pose
 
 VIEW_RADIUS = 1.0  # a view point lies within this distance of the object's footprint
 TALL_OBJECT = 1.2  # furniture at least this tall blocks the line of sight
@@ -221,3 +223,27 @@ def resample(points: np.ndarray, spacing: float) -> np.ndarray:
     if s[-1] - targets[-1] > 1e-6:
         targets = np.append(targets, s[-1])
     return np.stack([np.interp(targets, s, points[:, k]) for k in range(2)], axis=1)
+
+
+def turn_towards(poses: list[Pose], heading: float, turn_step: float) -> None:
+    """Append turn-in-place poses at the last pose until it is within one turn step of `heading`."""
+    x, y, yaw = poses[-1].as_tuple()
+    while abs(wrap(heading - yaw)) > turn_step + 1e-9:
+        yaw = float(wrap(yaw + math.copysign(turn_step, wrap(heading - yaw))))
+        poses.append(Pose(x, y, yaw))
+
+
+def drive_poses(grid: NavGrid, start: Pose, raw: np.ndarray, spacing: float, turn_step: float) -> list[Pose]:
+    """The poses of driving a grid path from `start`: smoothed, one pose per `spacing` metres, turning in place
+    (at most `turn_step` per pose) wherever the next point lies further round than that."""
+    poses = [start]
+    if len(raw) == 0:
+        return poses
+    path = resample(smooth_path(grid, raw), spacing)
+    x, y = start.x, start.y
+    for px, py in path[1:]:
+        heading = math.atan2(py - y, px - x)
+        turn_towards(poses, heading, turn_step)
+        x, y = float(px), float(py)
+        poses.append(Pose(x, y, heading))
+    return poses

@@ -17,7 +17,7 @@ from sim.layout import Layout, SceneConfig, generate_layout
 from sim.metrics import MAX_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS
 from sim.nmpc import NMPCConfig, unicycle_step
-from sim.planning import Field, NavGrid, arc_lengths, resample, smooth_path
+from sim.planning import Field, NavGrid, arc_lengths, drive_poses, turn_towards
 from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepFacts
 from sim.tasks import FOLLOW_GAP, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
 from sim.world import World
@@ -124,35 +124,20 @@ class Scene:
         self.world.close()
 
 
-def _turn_towards(poses: list[Pose], x: float, y: float, heading: float, turn_step: float) -> float:
-    """Append turn-in-place poses until within one turn step of `heading`; return the current yaw."""
-    yaw = poses[-1].yaw
-    while abs(wrap(heading - yaw)) > turn_step + 1e-9:
-        yaw = wrap(yaw + math.copysign(turn_step, wrap(heading - yaw)))
-        poses.append(Pose(x, y, yaw))
-    return yaw
-
-
 def plan_goal_poses(scene: Scene, start: Pose, instance_ids: tuple[str, ...], cfg: RolloutConfig) -> list[Pose]:
     """The expert's poses from `start` to STOP: drive the shortest path, then turn to face the nearest goal."""
     fld = scene.goal_field(instance_ids, expert=True)
     raw = scene.grid.path(fld, start.x, start.y)
     if len(raw) == 0:
         raise EpisodeUnavailable("goal unreachable from start")
-    path = resample(smooth_path(scene.grid, raw), cfg.step_spacing)
-    poses = [start]
-    x, y = start.x, start.y
-    for px, py in path[1:]:
-        heading = math.atan2(py - y, px - x)
-        _turn_towards(poses, x, y, heading, cfg.turn_step)
-        x, y = float(px), float(py)
-        poses.append(Pose(x, y, heading))
+    poses = drive_poses(scene.grid, start, raw, cfg.step_spacing, cfg.turn_step)
+    x, y = poses[-1].x, poses[-1].y
     end_cell = np.array(scene.grid.cell(x, y))
     reached = [i for i in instance_ids if i in scene.views and (scene.views[i] == end_cell).all(axis=1).any()]
     goal = min((scene.layout.instance(i) for i in reached or instance_ids),
                key=lambda inst: math.hypot(inst.x - x, inst.y - y))
     face = math.atan2(goal.y - y, goal.x - x)
-    _turn_towards(poses, x, y, face, cfg.turn_step)
+    turn_towards(poses, face, cfg.turn_step)
     if abs(wrap(face - poses[-1].yaw)) > 1e-6:
         poses.append(Pose(x, y, face))
     return poses

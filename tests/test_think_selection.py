@@ -4,10 +4,11 @@ from __future__ import annotations
 
 import dataclasses
 
+import numpy as np
 from synthetic_episodes import make_episode
 
 from navdata.recipe import ThinkSpec
-from navdata.think import FILL_TRIGGER, fired_triggers, select_think_steps
+from navdata.think import FILL_TRIGGER, ThinkBudget, fired_triggers, select_think_steps
 
 
 def test_key_moments_fire_where_they_happen() -> None:
@@ -33,35 +34,62 @@ def test_tracking_triggers() -> None:
     assert "target_occluded" not in fired_triggers(steps, "objectnav", 1.5)[5]
 
 
-def test_ratio_lands_on_target_and_is_deterministic() -> None:
+def _varied_episodes(count: int) -> list:
+    """Episodes of 20-80 steps with 0-6 extra doorway passages: some decision-rich, some straight."""
+    rng = np.random.default_rng(0)
+    episodes = []
+    for j in range(count):
+        episode = make_episode(f"scene_000-objectnav-{j:04d}", steps=int(rng.integers(20, 81)))
+        for i in rng.choice(np.arange(14, len(episode.steps) - 1), size=int(rng.integers(0, 7)), replace=False):
+            episode.steps[i].facts = dataclasses.replace(episode.steps[i].facts, in_doorway=True)
+        episodes.append(episode)
+    return episodes
+
+
+def _select(episodes, spec: ThinkSpec, seed: int = 3) -> list[list]:
+    budget = ThinkBudget(spec.target_ratio)
+    return [select_think_steps(e.steps, "objectnav", e.episode_id, spec, seed, budget=budget) for e in episodes]
+
+
+def test_the_ratio_holds_over_the_build_while_episodes_vary_with_their_decisions() -> None:
     spec = ThinkSpec()
-    for steps in (20, 37, 80):
-        episode = make_episode(steps=steps)
-        choices = select_think_steps(episode.steps, "objectnav", episode.episode_id, spec, seed=3)
-        assert sum(c.selected for c in choices) == round(0.16 * steps)
-        assert choices == select_think_steps(episode.steps, "objectnav", episode.episode_id, spec, seed=3)
-        assert all(c.triggers for c in choices if c.selected)
-        assert not any(c.triggers for c in choices if not c.selected)
+    episodes = _varied_episodes(60)
+    chosen = _select(episodes, spec)
+    total = sum(len(c) for c in chosen)
+    selected = sum(x.selected for c in chosen for x in c)
+    assert abs(selected / total - spec.target_ratio) <= 0.01, selected / total
+    ratios = [sum(x.selected for x in c) / len(c) for c in chosen]
+    assert max(ratios) - min(ratios) > 0.08, ratios  # not a fixed quota per episode
+    decision_rich = [r for r, e in zip(ratios, episodes, strict=True)
+                     if sum(s.facts.in_doorway for s in e.steps) / len(e.steps) > 0.08]
+    straight = [r for r, e in zip(ratios, episodes, strict=True)
+                if sum(s.facts.in_doorway for s in e.steps) / len(e.steps) < 0.03]
+    assert decision_rich and straight and np.mean(decision_rich) > np.mean(straight) + 0.03
+    stops = sum(c[-1].selected for c in chosen)
+    assert stops <= 0.05 * selected, (stops, selected)
+    assert chosen == _select(episodes, spec)  # deterministic
+    assert all(x.triggers for c in chosen for x in c if x.selected)
+    assert not any(x.triggers for c in chosen for x in c if not x.selected)
 
 
 def test_priority_order_wins_when_the_budget_is_short() -> None:
-    episode = make_episode(steps=20)  # budget 3 of the 5 steps where triggers fire
+    episode = make_episode(steps=20)  # budget 3 of the 4 decision steps (the stop is not a decision)
     spec = ThinkSpec(triggers=("stop", "goal_first_visible", "episode_start", "doorway", "new_room"))
     chosen = [i for i, c in enumerate(select_think_steps(episode.steps, "objectnav", "e", spec, 0)) if c.selected]
-    assert chosen == [0, 12, 19]
+    assert chosen == [0, 8, 12]
 
 
 def test_fill_to_target_adds_spaced_steps_only_when_enabled() -> None:
-    episode = make_episode(steps=50)  # budget 8; triggers fire at five steps (0, 8, 9, 12, 49)
+    episode = make_episode(steps=50)  # budget 8; decisions at four steps (0, 8, 9, 12)
     filled = select_think_steps(episode.steps, "objectnav", "e", ThinkSpec(), 0)
     fills = [i for i, c in enumerate(filled) if FILL_TRIGGER in c.triggers]
-    assert fills == [21, 30, 39]  # the middle of the longest gaps
+    assert fills == [21, 30, 39, 48]  # the middle of the longest gaps, never the stop step
     unfilled = select_think_steps(episode.steps, "objectnav", "e", ThinkSpec(fill_to_target=False), 0)
-    assert sum(c.selected for c in unfilled) == 5
+    assert sum(c.selected for c in unfilled) == 4
 
 
 def test_disabled_triggers_do_not_select() -> None:
     episode = make_episode(steps=20)
-    spec = ThinkSpec(triggers=("stop",), fill_to_target=False)
+    spec = ThinkSpec(triggers=("doorway",), fill_to_target=False)
     chosen = [i for i, c in enumerate(select_think_steps(episode.steps, "objectnav", "e", spec, 0)) if c.selected]
-    assert chosen == [19]
+    assert chosen == [8]
