@@ -20,7 +20,7 @@ import json
 import os
 import random
 import time
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -36,6 +36,7 @@ from annotators.prompt import DEFAULT_TEMPLATE, MAX_HISTORY_FRAMES, PromptTempla
 from annotators.records import AnnotationRequest, AnnotationResponse, AnnotatorIdentity
 
 _EXCERPT_CHARS = 300  # of a failed answer's body, kept for the drop ledger
+_SCRUBBED_BYTES = 1 << 16  # the part of a failed body scrubbed of the key before the excerpt is cut from it
 _PROBE_TIMEOUT_S = 10.0
 
 
@@ -96,12 +97,17 @@ class _Attempt:
     retry_after_s: float | None = None
 
 
-def validate_answer(body: bytes) -> _Attempt:
+def _excerpt(text: str, scrub: Callable[[str], str]) -> str:
+    """The start of a failed answer for the ledger, scrubbed *before* it is cut: a key cut in two is still a key."""
+    return scrub(text)[:_EXCERPT_CHARS]
+
+
+def validate_answer(body: bytes, scrub: Callable[[str], str] = str) -> _Attempt:
     """A 200 answer's body -> its text, or the reason it is unusable (malformed, empty, truncated)."""
-    excerpt = body[:_EXCERPT_CHARS].decode(errors="replace")
+    excerpt = _excerpt(body[:_SCRUBBED_BYTES].decode(errors="replace"), scrub)
     try:
         data = json.loads(body)
-    except ValueError:
+    except (ValueError, RecursionError):
         return _Attempt(excerpt, "malformed")
     choices = data.get("choices") if isinstance(data, dict) else None
     choice = choices[0] if isinstance(choices, list) and choices else None
@@ -110,7 +116,7 @@ def validate_answer(body: bytes) -> _Attempt:
         return _Attempt(excerpt, "malformed")
     text = message.get("content") or ""
     if choice.get("finish_reason") == "length":
-        return _Attempt(text[:_EXCERPT_CHARS], "truncated")
+        return _Attempt(_excerpt(text, scrub), "truncated")
     if not text.strip():
         return _Attempt("", "empty")
     return _Attempt(text)
@@ -145,9 +151,12 @@ class OpenAICompatAnnotator:
         name = self.options.api_key_env
         if name is None:
             return None
-        key = os.environ.get(name)
+        key = (os.environ.get(name) or "").strip()  # a key pasted with its newline is still the key
         if not key:
             raise AnnotatorUnavailable(f"environment variable {name} (annotator.options.api_key_env) is not set")
+        if not key.isprintable() or any(c.isspace() for c in key):
+            raise AnnotatorUnavailable(f"environment variable {name} (annotator.options.api_key_env) holds white "
+                                       "space or control characters inside the key")
         return key
 
     def _client(self, connections: int, timeout_s: float) -> httpx2.Client:
@@ -236,12 +245,12 @@ class OpenAICompatAnnotator:
             return _Attempt("", "connection", retryable=True)
         status = response.status_code
         if status == 200:
-            return validate_answer(response.content)
-        excerpt = response.content[:_EXCERPT_CHARS].decode(errors="replace")
+            return validate_answer(response.content, self._scrub)
+        excerpt = _excerpt(response.content[:_SCRUBBED_BYTES].decode(errors="replace"), self._scrub)
         retryable = status == 429 or status >= 500
         return _Attempt(excerpt, f"http_{status}", retryable, _retry_after(response) if retryable else None)
 
     def _scrub(self, text: str) -> str:
         """A server may echo request headers in an error body; the key never reaches the ledger."""
-        key = os.environ.get(self.options.api_key_env) if self.options.api_key_env else None
+        key = (os.environ.get(self.options.api_key_env) or "").strip() if self.options.api_key_env else ""
         return text.replace(key, "***") if key else text

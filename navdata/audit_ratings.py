@@ -16,7 +16,9 @@ from typing import Any
 
 from navdata.audit import AnnotationView, AuditError, Dataset, annotations
 from navdata.audit_plots import data_uri
-from navdata.fsutil import write_text_atomic
+from navdata.fsutil import parse_json, read_text_capped, write_text_atomic
+
+MAX_RATINGS_BYTES = 256 << 20  # a rater's file: a few kilobytes per rated sample
 
 VERDICTS = ("good", "bad")
 FILTER_DECISIONS = ("kept", "dropped")
@@ -88,18 +90,19 @@ def read_ratings(path: Path, ds: Dataset) -> tuple[list[Rating], int]:
     first bad line."""
     views = {ds.rows[a.index]["sample_id"]: a for a in annotations(ds)}
     try:
-        text = path.read_text()
+        text = read_text_capped(path, MAX_RATINGS_BYTES)
     except FileNotFoundError:
         raise AuditError(f"{path}: ratings file not found") from None
-    except (OSError, UnicodeDecodeError) as error:
+    except (OSError, ValueError) as error:  # UnicodeDecodeError and an oversized file are ValueErrors
         raise AuditError(f"{path}: cannot read ratings ({error})") from None
-    ratings, unrated = [], 0
+    latest: dict[tuple[str, str], Rating] = {}  # a sample rated again by the same rater: the later line counts
+    unrated = 0
     for number, line in enumerate(text.splitlines(), 1):
         if not line.strip():
             continue
         where = f"{path}:{number}"
         try:
-            entry = json.loads(line)
+            entry = parse_json(line)
         except json.JSONDecodeError:
             raise AuditError(f"{where}: not a JSON line") from None
         if not isinstance(entry, dict) or not isinstance(entry.get("sample_id"), str):
@@ -113,8 +116,10 @@ def read_ratings(path: Path, ds: Dataset) -> tuple[list[Rating], int]:
         view = views.get(entry["sample_id"])
         if view is None:
             raise AuditError(f"{where}: sample {entry['sample_id']} is not an annotation of {ds.root}")
-        ratings.append(Rating(entry["sample_id"], verdict, str(entry.get("rater") or "anonymous"),
-                              "kept" if view.kept else "dropped", view.filter, view.reason))
+        rater = str(entry.get("rater") or "anonymous")
+        latest[(entry["sample_id"], rater)] = Rating(entry["sample_id"], verdict, rater,
+                                                     "kept" if view.kept else "dropped", view.filter, view.reason)
+    ratings = list(latest.values())
     if not ratings:
         raise AuditError(f"{path}: no rated lines (set verdict to {' or '.join(VERDICTS)})")
     return ratings, unrated

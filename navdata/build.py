@@ -8,9 +8,9 @@ an uninterrupted one. An output directory built from another recipe is refused u
 from __future__ import annotations
 
 import dataclasses
+import errno
 import importlib.metadata
 import json
-import shutil
 import subprocess
 import time
 from collections import Counter
@@ -24,7 +24,17 @@ from annotators import ErrorBudget, ErrorBudgetExceeded, build_annotator
 from annotators.records import AnnotatorIdentity
 from filters import filter_class
 from navdata.executors import Executor, UnitFailed, WorkersLost, make_executor
-from navdata.fsutil import atomic_path, remove_owned, write_json_atomic, write_text_atomic
+from navdata.fsutil import (
+    OutputRefused,
+    OwnedOutput,
+    atomic_path,
+    claim_output,
+    claim_path,
+    remove_temporaries,
+    remove_written,
+    write_json_atomic,
+    write_text_atomic,
+)
 from navdata.manifest import (
     FORMAT,
     LEDGER,
@@ -58,7 +68,10 @@ from navdata.units import (
 
 WORK_DIR = ".work"
 BUILD_STATE = f"{WORK_DIR}/build.json"
-OWNED_PATHS = (DATA_DIR, EPISODES_DIR, "ledger", WORK_DIR, MANIFEST, "README.md")
+SUBFOLDERS = (DATA_DIR, EPISODES_DIR, "ledger", WORK_DIR)
+# the answer cache's entries (`annotators.cache`): its writer knows nothing of the output's write log
+CACHE_ENTRIES = r"[0-9a-f]{2}/\.?[0-9a-f]{64}\.json(\.tmp-.+)?"
+DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO)
 _REPO = Path(__file__).resolve().parent.parent
 
 
@@ -87,23 +100,49 @@ def _recorded_hash(out: Path) -> str | None:
     return None
 
 
-def prepare_out_dir(out: Path, digest: str, overwrite: bool) -> None:
-    """Refuse a directory holding another build (or other files) unless `overwrite`, which removes only the
-    paths a build writes."""
-    if out.exists() and not out.is_dir():
-        raise BuildRefused(f"{out}: exists and is not a directory")
-    recorded = _recorded_hash(out) if out.exists() else None
-    foreign = out.exists() and recorded is None and any(out.iterdir())
-    if overwrite and (foreign or (recorded is not None and recorded != digest)):
-        remove_owned(out, OWNED_PATHS)
-    elif recorded is not None and recorded != digest:
-        raise BuildRefused(f"{out}: holds a build of a different recipe (hash {recorded[:12]}); "
-                           "pass --overwrite to replace it")
-    elif foreign:
-        raise BuildRefused(f"{out}: not empty and not a navdata build; pass --overwrite or choose another --out")
-    (out / WORK_DIR).mkdir(parents=True, exist_ok=True)
-    if not (out / BUILD_STATE).exists():
-        write_json_atomic(out / BUILD_STATE, {"recipe_hash": digest})
+def open_build_dir(out: Path, digest: str, overwrite: bool) -> OwnedOutput:
+    """Claim `out` for this build (lock held until released). A folder holding another recipe's build, or another
+    command's output, is refused unless `overwrite`, which removes only what navdata wrote there; a folder navdata
+    did not write is always refused. Temporary files a killed run left are removed."""
+    try:
+        owned = claim_output(out, "build", subfolders=SUBFOLDERS)
+    except OutputRefused as error:
+        raise BuildRefused(str(error)) from None
+    try:
+        recorded = _recorded_hash(out)
+        other = owned.record.get("command")
+        if other != "build" or (recorded is not None and recorded != digest):
+            what = f"a navdata {other} output" if other != "build" else \
+                f"a build of a different recipe (hash {recorded[:12]})"
+            if not overwrite:
+                raise BuildRefused(f"{out}: holds {what}; pass --overwrite to replace what navdata wrote there")
+            owned.reset("build")
+        remove_temporaries(out)
+        if not (out / BUILD_STATE).exists():
+            write_json_atomic(out / BUILD_STATE, {"recipe_hash": digest})
+    except BaseException:
+        owned.release()
+        raise
+    return owned
+
+
+def _finished(out: Path, digest: str) -> dict[str, Any] | None:
+    """The manifest, if it belongs to this recipe and the files it lists are there, whole, with nothing else of
+    ours beside them (sizes only: `verify` checks the hashes). Otherwise the build assembles again."""
+    try:
+        manifest = json.loads((out / MANIFEST).read_text())
+        files = manifest["files"]
+        listed = {e["path"]: e["bytes"] for group in ("data", "episodes", "ledger") for e in files[group]}
+    except (FileNotFoundError, json.JSONDecodeError, KeyError, TypeError):
+        return None
+    if manifest.get("recipe_hash") != digest:
+        return None
+    for rel, size in listed.items():
+        path = out / rel
+        if not path.is_file() or path.stat().st_size != size:
+            return None
+    on_disk = {p.relative_to(out).as_posix() for d in (DATA_DIR, EPISODES_DIR) for p in (out / d).glob("*.parquet")}
+    return manifest if on_disk <= set(listed) else None
 
 
 def package_provenance() -> dict[str, Any]:
@@ -164,11 +203,17 @@ def build(
     started = time.perf_counter()
     out = Path(out).resolve()
     digest = recipe_hash(recipe)
-    prepare_out_dir(out, digest, overwrite)
-    if _recorded_hash(out) == digest and (out / MANIFEST).exists():
-        manifest = json.loads((out / MANIFEST).read_text())
-        return BuildOutcome(manifest, 0, 0, already_complete=True)
+    with open_build_dir(out, digest, overwrite):
+        manifest = _finished(out, digest)
+        if manifest is not None:
+            return BuildOutcome(manifest, 0, 0, already_complete=True)
+        return _build(recipe, out, digest, workers, executor, progress, source, started)
+
+
+def _build(recipe: Recipe, out: Path, digest: str, workers: int, executor: Executor | None, progress: bool,
+           source: EpisodeSource, started: float) -> BuildOutcome:
     work_dir = out / WORK_DIR
+    claim_path(annotator_workspace(work_dir) / "cache", tree_pattern=CACHE_ENTRIES)
     units = plan_units(recipe)
     # a unit whose annotator calls failed is redone on resume: its good answers come from the annotator's cache, so
     # only the failed requests are sent again
@@ -195,6 +240,9 @@ def build(
                     ran.append(marker)
                     _check_error_budget(annotator.error_budget, ran)
     except UnitFailed as failure:
+        if failure.os_errno in DISK_ERRNOS:  # the disk, not the unit: one line, exit 1, resumable
+            raise OSError(failure.os_errno, f"{failure.summary} (in unit {failure.item.unit.unit_id}; rerun the "
+                          "same command to resume)") from None
         raise BuildFailed(_unit_failure(work_dir, failure)) from None
     except WorkersLost as lost:
         raise BuildFailed(f"unit {lost.item.unit.unit_id}: its workers kept dying ({lost}); "
@@ -210,7 +258,10 @@ def _unit_failure(work_dir: Path, failure: UnitFailed) -> str:
     """The one line reporting an application error; the traceback goes to a file inside the output."""
     unit_id = failure.item.unit.unit_id
     log = work_dir / "errors" / f"{unit_id}.txt"
-    write_text_atomic(log, failure.traceback_text)
+    try:
+        write_text_atomic(log, failure.traceback_text)
+    except OSError as error:
+        return f"unit {unit_id} raised {failure.summary} (not retried; its traceback could not be saved: {error})"
     return f"unit {unit_id} raised {failure.summary} (not retried; traceback in {log})"
 
 
@@ -236,12 +287,6 @@ def _sum_stages(markers: list[dict[str, Any]]) -> dict[str, dict[str, int]]:
     return {name: c.as_dict() for name, c in totals.items()}
 
 
-def _remove_stale(directory: Path, keep: set[Path]) -> None:
-    for path in directory.glob("*.parquet"):
-        if path not in keep:
-            path.unlink()
-
-
 def assemble(
     out: Path, recipe: Recipe, digest: str, units: list[WorkUnit], markers: dict[str, dict[str, Any]],
     executor: dict[str, Any], build_seconds: float, annotator: AnnotatorIdentity,
@@ -265,8 +310,8 @@ def assemble(
         episode_files.append(write_episode_file(
             split, [UnitPaths.of(work_dir, u.unit_id).episodes for u in split_units], out,
             recipe.shards.row_group_rows))
-    _remove_stale(out / DATA_DIR, set(step_files))
-    _remove_stale(out / EPISODES_DIR, set(episode_files))
+    remove_written(out, under=DATA_DIR, keep=step_files)  # shards of an earlier assembly, only ones we wrote
+    remove_written(out, under=EPISODES_DIR, keep=episode_files)
     ledger = out / LEDGER
     ledger_lines = 0
     with atomic_path(ledger) as tmp, tmp.open("wb") as sink:  # streamed: the drops are never all in memory
@@ -320,7 +365,8 @@ def assemble(
     splits = list(facts["splits"])
     write_text_atomic(out / "README.md", dataset_card(recipe.name, splits, summary_table(manifest).splitlines()))
     write_json_atomic(out / MANIFEST, manifest)
-    shutil.rmtree(work_dir / "units", ignore_errors=True)
+    remove_written(out, under=f"{WORK_DIR}/units")
+    remove_written(out, under=f"{WORK_DIR}/errors")  # from earlier failed runs: every unit has now succeeded
     return manifest
 
 

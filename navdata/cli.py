@@ -7,13 +7,14 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import time
 from pathlib import Path
 
 from tqdm import tqdm
 
-from navdata.cli_args import USER_ERROR, int_within
+from navdata.cli_args import IO_FAILED, USER_ERROR, int_within, os_error_line
 
 _positive, _seed, _resolution = int_within(1), int_within(0), int_within(16, 2048)
 
@@ -53,6 +54,7 @@ def _table(rows: list[tuple[str, str]]) -> str:
 
 
 def run_eval(args: argparse.Namespace) -> int:
+    from navdata.cli_train import policy_options
     from navdata.fsutil import write_json_atomic
     from sim.evaluate import POLICIES, Evaluator, aggregate, result_records
     from sim.rollout import RolloutConfig
@@ -65,7 +67,7 @@ def run_eval(args: argparse.Namespace) -> int:
             raise ValueError(f"--out {args.out}: output directory does not exist: {out.resolve().parent}")
     cfg = RolloutConfig(camera=args.camera, width=args.resolution, height=args.resolution)
     evaluator = Evaluator(cfg, _scene_config(args))  # validates the flags before any work starts
-    policy = POLICIES[args.policy](cfg, args.seed)
+    policy = POLICIES[args.policy](cfg, args.seed, **policy_options(args))
     started = time.perf_counter()
     with tqdm(total=args.episodes, desc=f"eval {args.policy} on {args.task}", unit="ep",
               disable=args.quiet) as bar:
@@ -76,6 +78,8 @@ def run_eval(args: argparse.Namespace) -> int:
     record = {"policy": args.policy, "task": args.task, "split": args.split, "seed": args.seed,
               "camera": args.camera, "resolution": args.resolution, "aggregate": figures,
               "episodes": result_records(results), "seconds": round(elapsed, 2)}
+    if hasattr(policy, "summary"):  # a learned policy's own figures (inference time, think rate)
+        record["policy_stats"] = policy.summary()
     if args.out:
         write_json_atomic(Path(args.out), record)
     rows = [("policy", args.policy), ("task", args.task + (f" / {args.split}" if args.split else "")),
@@ -102,6 +106,8 @@ def build_parser() -> argparse.ArgumentParser:
     from navdata.audit_cli import register as register_audit_command
     from navdata.cli_build import register as register_build_commands
     from navdata.cli_data import register as register_data_commands
+    from navdata.cli_train import add_eval_flags, register_checkpoint_policy
+    from navdata.cli_train import register as register_train_command
     from sim.evaluate import POLICIES
     from sim.mjcf import CAMERA_PRESETS
     from sim.records import TASK_SPLITS, TASKS
@@ -117,6 +123,8 @@ def build_parser() -> argparse.ArgumentParser:
     register_build_commands(sub)
     register_audit_command(sub)
     register_data_commands(sub)
+    register_train_command(sub)
+    register_checkpoint_policy()
 
     ev = sub.add_parser(
         "eval", help="run a policy in closed loop and report SR/SPL (goal tasks) or SR/TR/CR (tracking)",
@@ -134,6 +142,7 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--resolution", type=_resolution, default=224, help="square frame size in pixels")
     ev.add_argument("--out", default=None, help="write per-episode records and aggregates to this JSON file")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
+    add_eval_flags(ev)
     _add_scene_flags(ev)
     ev.set_defaults(handler=run_eval)
 
@@ -165,11 +174,20 @@ def main(argv: list[str] | None = None) -> int:
     except KeyboardInterrupt:
         print("navdata: interrupted", file=sys.stderr)
         return 130
+    except BrokenPipeError:  # e.g. `navdata build ... | head`: the reader left; say so once, quietly
+        os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        print(f"navdata {args.command}: output pipe closed", file=sys.stderr)
+        return IO_FAILED
     except (ValueError, FileNotFoundError, NotADirectoryError, PermissionError, json.JSONDecodeError) as error:
         if args.debug:
             raise
         print(f"navdata {args.command}: error: {error}", file=sys.stderr)
         return USER_ERROR
+    except OSError as error:  # a full disk, a read-only folder: what was finished stays, a rerun resumes
+        if args.debug:
+            raise
+        print(f"navdata {args.command}: error: {os_error_line(error)}", file=sys.stderr)
+        return IO_FAILED
 
 
 if __name__ == "__main__":

@@ -6,14 +6,23 @@ import argparse
 import sys
 from collections.abc import Callable
 
-# exit codes: 1 a verify mismatch, 2 a user error, 3 annotator failures past the error budget, 4 a failed unit
+# exit codes: 1 a verify mismatch or a failed write (disk full, read-only, output pipe closed), 2 a user error,
+# 3 annotator failures past the error budget, 4 a failed unit
 VERIFY_FAILED, USER_ERROR, ANNOTATION_FAILED, BUILD_FAILED = 1, 2, 3, 4
+IO_FAILED = 1
 
 
 def fail(message: str, code: int = USER_ERROR) -> int:
     """Print one line on stderr and return the exit code: a user sees what went wrong, not a traceback."""
     print(message, file=sys.stderr)
     return code
+
+
+def os_error_line(error: OSError) -> str:
+    """`No space left on device: PATH` rather than `[Errno 28] ...` with a traceback."""
+    reason = error.strerror or str(error)
+    where = f": {error.filename}" if error.filename else ""
+    return f"{reason}{where} (finished work is kept; rerun the same command to resume)"
 
 
 def int_within(low: int, high: int | None = None) -> Callable[[str], int]:

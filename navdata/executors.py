@@ -48,9 +48,11 @@ MAX_RETRIES = 3  # runs of a unit after the first that infrastructure failures m
 class UnitFailed(Exception):
     """A unit raised (an application error): not retried, the build stops."""
 
-    def __init__(self, item: Any, summary: str, traceback_text: str) -> None:
-        super().__init__(summary)
-        self.item, self.summary, self.traceback_text = item, summary, traceback_text
+    def __init__(self, item: Any, error: BaseException, traceback_text: str) -> None:
+        super().__init__(error_summary(error))
+        self.item, self.summary, self.traceback_text = item, error_summary(error), traceback_text
+        # a full disk or a read-only folder is not a bug in the unit: the build reports it as such
+        self.os_errno = error.errno if isinstance(error, OSError) else None
 
 
 class WorkersLost(Exception):
@@ -117,7 +119,7 @@ class InlineExecutor(_InProcess):
             try:
                 result = fn(item)
             except Exception as error:
-                raise UnitFailed(item, error_summary(error), traceback.format_exc()) from error
+                raise UnitFailed(item, error, traceback.format_exc()) from error
             yield result
 
 
@@ -136,9 +138,10 @@ class LocalProcessExecutor(_InProcess):
         attempts: Counter[int] = Counter()
         context = multiprocessing.get_context("spawn")
         while pending:
-            pool = ProcessPoolExecutor(self.workers, mp_context=context, initializer=_one_render_thread)
+            pool = ProcessPoolExecutor(self.workers, mp_context=context, initializer=_init_worker,
+                                       initargs=(os.getpid(),))
             running: dict[Future[Result], tuple[int, Item]] = {}
-            broken = False
+            broken = finished = False
             try:
                 while running or (pending and not broken):
                     while pending and not broken and len(running) < 2 * self.workers:
@@ -163,10 +166,14 @@ class LocalProcessExecutor(_InProcess):
                                                         f"({error_summary(error)})") from None
                             pending.appendleft((index, item))
                         except Exception as error:
-                            raise UnitFailed(item, error_summary(error), _remote_traceback(error)) from None
+                            raise UnitFailed(item, error, _remote_traceback(error)) from None
                         else:
                             yield result
+                finished = True
             finally:
+                if not finished:  # stopped early (an error, Ctrl-C, the consumer gave up): no unit runs on
+                    for process in list(getattr(pool, "_processes", {}).values()):  # the pool's live workers
+                        process.kill()
                 pool.shutdown(wait=True, cancel_futures=True)
 
 
@@ -176,11 +183,25 @@ def _remote_traceback(error: BaseException) -> str:
     return remote if isinstance(remote, str) else "".join(traceback.format_exception(error))
 
 
-def _one_render_thread() -> None:
-    """Worker initializer: headless GL with one llvmpipe thread (imports sim, which imports no MuJoCo yet)."""
+def _init_worker(driver_pid: int) -> None:
+    """Worker initializer: die with the driver (a killed build leaves no worker writing into its output), and
+    headless GL with one llvmpipe thread (imports sim, which imports no MuJoCo yet)."""
+    die_with_parent(driver_pid)
     from sim.gl import configure
 
     configure(threads=1)
+
+
+def die_with_parent(parent_pid: int) -> None:
+    """Ask Linux to SIGKILL this process when its parent dies (PR_SET_PDEATHSIG); exit now if it already has."""
+    import ctypes
+    import signal
+
+    pr_set_pdeathsig = 1
+    with contextlib.suppress(OSError, AttributeError):  # not Linux: no parent-death signal to ask for
+        ctypes.CDLL(None, use_errno=True).prctl(pr_set_pdeathsig, int(signal.SIGKILL), 0, 0, 0)
+    if os.getppid() != parent_pid:
+        os._exit(1)
 
 
 def worker_env() -> dict[str, str]:
@@ -305,7 +326,7 @@ class RayExecutor:
                     cause = _innermost(error)
                     if isinstance(cause, RayError):  # e.g. the annotator pool died under the unit
                         raise WorkersLost(item, error_summary(cause)) from None
-                    raise UnitFailed(item, error_summary(cause), _ANSI.sub("", str(error))) from None
+                    raise UnitFailed(item, cause, _ANSI.sub("", str(error))) from None
                 except RayError as error:
                     raise WorkersLost(item, f"{error_summary(error)} (Ray retried it {self.max_retries} times)") \
                         from None

@@ -20,7 +20,6 @@ from __future__ import annotations
 import hashlib
 import json
 import math
-import shutil
 from collections import Counter, deque
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
@@ -33,7 +32,16 @@ import pyarrow.parquet as pq
 import yaml
 from datasets import Features, Image, List, Value
 
-from navdata.fsutil import remove_owned, sha256_file, write_json_atomic, write_text_atomic
+from navdata.fsutil import (
+    OutputRefused,
+    OwnedOutput,
+    claim_output,
+    claim_path,
+    remove_written,
+    sha256_file,
+    write_json_atomic,
+    write_text_atomic,
+)
 from navdata.manifest import FORMAT as BUILD_FORMAT
 from navdata.manifest import MANIFEST, content_hash, file_entry
 from navdata.plan import derive_seed, largest_remainder
@@ -47,7 +55,6 @@ MIX_LEDGER = "ledger/drops.jsonl"
 NAV, VIDEOQA, DATASET = "nav", "videoqa", "dataset"
 SOURCE_KINDS = (NAV, VIDEOQA, DATASET)
 _WORK = ".work"
-_OWNED = (DATA_DIR, "ledger", _WORK, MANIFEST, "README.md")
 _POSITION = "_position"
 
 MIXED_FEATURES = Features({
@@ -351,6 +358,7 @@ def _prepare_videoqa(spec: SourceSpec, mix: MixSpec, where: str, work: Path,
     rows_in = samples = 0
     dropped: Counter[str] = Counter()
     try:
+        claim_path(staging)
         with pq.ParquetWriter(staging, MIXED_SCHEMA, compression="zstd") as writer:
             buffer: list[dict[str, Any]] = []
             for record in adapter.records():
@@ -421,28 +429,38 @@ class MixOutcome:
     manifest: dict[str, Any]
 
 
-def _prepare_out(out: Path, overwrite: bool) -> None:
-    if out.exists() and not out.is_dir():
-        raise MixError(f"{out}: exists and is not a directory")
-    if out.exists() and any(out.iterdir()):
+def _prepare_out(out: Path, overwrite: bool) -> OwnedOutput:
+    """Claim `out` (lock held); an earlier output in it is replaced only with `overwrite`, and only what navdata
+    wrote there."""
+    try:
+        owned = claim_output(out, "mix", subfolders=(DATA_DIR, "ledger", _WORK))
+    except OutputRefused as error:
+        raise MixError(str(error)) from None
+    earlier = [n for n in (DATA_DIR, "ledger", MANIFEST, "README.md") if (out / n).exists()]
+    if earlier or owned.record.get("command") != "mix":
         if not overwrite:
-            raise MixError(f"{out}: not empty; choose an empty --out or pass --overwrite (which replaces only "
-                           "what a mix writes)")
-        remove_owned(out, _OWNED)  # only what a mix writes
-    (out / _WORK).mkdir(parents=True, exist_ok=True)
+            owned.release()
+            raise MixError(f"{out}: holds an earlier navdata output ({', '.join(earlier) or 'another command'}); "
+                           "choose an empty --out or pass --overwrite (which replaces only what navdata wrote)")
+        owned.reset("mix")
+    remove_written(out, under=_WORK)  # staging a killed mix left
+    return owned
 
 
 def mix(spec: MixSpec, out: Path, *, overwrite: bool = False) -> MixOutcome:
     """Write the mixture of `spec` into `out` (shards, ledger, card, manifest last)."""
     out = Path(out).resolve()
-    created = not out.exists()
-    _prepare_out(out, overwrite)
+    owned = _prepare_out(out, overwrite)
+    done = False
     try:
-        return _mix(spec, out, out / _WORK)
+        outcome = _mix(spec, out, out / _WORK)
+        done = True
+        return outcome
     finally:
-        shutil.rmtree(out / _WORK, ignore_errors=True)  # staging only; a failed mix leaves no manifest
-        if created and not any(out.iterdir()):
-            out.rmdir()
+        remove_written(out, under=_WORK)  # staging only; a failed mix leaves no manifest
+        if not done and owned.fresh:
+            owned.discard()
+        owned.release()
 
 
 def _mix(spec: MixSpec, out: Path, work: Path) -> MixOutcome:
@@ -499,6 +517,8 @@ def _write_shards(spec: MixSpec, prepared: list[Prepared], counts: list[int], ou
     per_shard = spec.shards.max_rows
     shard_count = math.ceil(total / per_shard)
     staging = [work / f"shard-{k:05d}.parquet" for k in range(shard_count)]
+    for path in staging:
+        claim_path(path)
     writers = [pq.ParquetWriter(p, _STAGING_SCHEMA, compression="zstd") for p in staging]
     try:
         for p, count, positions in zip(prepared, counts, _positions(counts, spec.seed), strict=True):

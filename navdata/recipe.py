@@ -9,6 +9,7 @@ from __future__ import annotations
 import dataclasses
 import hashlib
 import json
+import math
 import types
 import typing
 from dataclasses import dataclass, field
@@ -19,6 +20,7 @@ import yaml
 
 from annotators import annotator_class, annotator_names
 from filters import filter_class, filter_names
+from sim.layout import SceneConfig
 from sim.mjcf import CAMERA_PRESETS as SIM_CAMERAS
 from sim.records import TASK_SPLITS, TASKS
 
@@ -34,6 +36,12 @@ THINK_TRIGGERS = (
     "stop",
 )
 CAMERA_PRESETS = tuple(SIM_CAMERAS)  # the simulator's presets, in its order
+# Plan size limits, checked before anything is allocated: the full-scale recipe plans 718 scenes x 135 episodes
+MAX_SCENES = 1_000_000
+MAX_EPISODES_PER_SCENE = 100_000
+MAX_EPISODES = 20_000_000
+MAX_UNITS = 2_000_000
+MAX_CONFIG_BYTES = 1 << 20  # a recipe or mix spec is a few kilobytes; /dev/zero is not one
 
 
 class RecipeError(ValueError):
@@ -47,19 +55,22 @@ def _check(condition: bool, message: str) -> None:
 
 @dataclass(frozen=True)
 class ScenesSpec:
+    """How many apartments, and how they are drawn: the bounds and defaults are the simulator's (SceneConfig)."""
+
     count: int
     seed: int = 0
-    min_rooms: int = 3
-    max_rooms: int = 8
-    room_min_size: float = 2.6
-    room_max_size: float = 5.5
+    min_rooms: int = SceneConfig.min_rooms
+    max_rooms: int = SceneConfig.max_rooms
+    room_min_size: float = SceneConfig.room_min_size
+    room_max_size: float = SceneConfig.room_max_size
 
     def __post_init__(self) -> None:
-        _check(self.count > 0, "count: must be > 0")
-        _check(self.min_rooms >= 1, "min_rooms: must be >= 1")
-        _check(self.max_rooms >= self.min_rooms, "max_rooms: must be >= min_rooms")
-        _check(self.room_min_size > 0, "room_min_size: must be > 0")
-        _check(self.room_max_size >= self.room_min_size, "room_max_size: must be >= room_min_size")
+        _check(0 < self.count <= MAX_SCENES, f"count: must be in [1, {MAX_SCENES}]")
+        self.to_scene_config()
+
+    def to_scene_config(self) -> SceneConfig:
+        """The simulator's settings; its own checks are the recipe's (an error names the field)."""
+        return SceneConfig(self.min_rooms, self.max_rooms, self.room_min_size, self.room_max_size)
 
 
 @dataclass(frozen=True)
@@ -77,22 +88,15 @@ class CameraSpec:
     width: int = 224
     height: int = 224
 
-    def __post_init__(self) -> None:
+    def __post_init__(self) -> None:  # the size bounds are the simulator's: see _check_rollout
         _check(self.preset in CAMERA_PRESETS, f"preset: must be one of {', '.join(CAMERA_PRESETS)}")
-        _check(16 <= self.width <= 4096, "width: must be in [16, 4096]")
-        _check(16 <= self.height <= 4096, "height: must be in [16, 4096]")
 
 
 @dataclass(frozen=True)
 class TrajectorySpec:
     step_spacing: float = 0.25  # metres between steps
     turn_step_deg: float = 30.0
-    horizon: int = 8  # waypoints per trajectory label
-
-    def __post_init__(self) -> None:
-        _check(self.step_spacing > 0, "step_spacing: must be > 0")
-        _check(0 < self.turn_step_deg <= 180, "turn_step_deg: must be in (0, 180]")
-        _check(self.horizon >= 1, "horizon: must be >= 1")
+    horizon: int = 8  # waypoints per trajectory label (bounds: the simulator's, see _check_rollout)
 
 
 @dataclass(frozen=True)
@@ -183,9 +187,16 @@ class Recipe:
 
     def __post_init__(self) -> None:
         _check(bool(self.name), "name: must not be empty")
-        _check(self.episodes_per_scene >= 1, "episodes_per_scene: must be >= 1")
+        _check(1 <= self.episodes_per_scene <= MAX_EPISODES_PER_SCENE,
+               f"episodes_per_scene: must be in [1, {MAX_EPISODES_PER_SCENE}]")
         _check(bool(self.tasks), "tasks: name at least one task")
         _check(self.limit_episodes is None or self.limit_episodes >= 1, "limit_episodes: must be >= 1")
+        episodes = self.scenes.count * self.episodes_per_scene
+        _check(episodes <= MAX_EPISODES, f"episodes_per_scene: scenes.count x episodes_per_scene = {episodes} "
+               f"episodes, over the limit of {MAX_EPISODES}")
+        units = self.scenes.count * len(self.tasks) * math.ceil(self.episodes_per_scene / self.work.episodes_per_unit)
+        _check(units <= MAX_UNITS, f"work.episodes_per_unit: the plan would have {units} work units, over the limit "
+               f"of {MAX_UNITS}; raise episodes_per_unit")
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -228,6 +239,8 @@ def _convert(value: Any, hint: Any, path: str) -> Any:
     if hint is float:
         if isinstance(value, bool) or not isinstance(value, int | float):
             raise RecipeError(f"{path}: must be a number")
+        if not math.isfinite(value):
+            raise RecipeError(f"{path}: must be a finite number")
         return float(value)
     if hint is str:
         if not isinstance(value, str):
@@ -304,7 +317,29 @@ def parse_recipe(data: Any) -> Recipe:
     for task, spec in recipe.tasks.items():
         if spec.task_split is not None and spec.task_split not in TASK_SPLITS[task]:
             raise RecipeError(f"tasks.{task}.task_split: must be one of {', '.join(TASK_SPLITS[task])} or null")
+    _check_rollout(recipe)
     return recipe
+
+
+_ROLLOUT_SECTIONS = {"width": "camera", "height": "camera", "step_spacing": "trajectory",
+                     "turn_step_deg": "trajectory", "horizon": "trajectory"}
+
+
+def _check_rollout(recipe: Recipe) -> None:
+    """The simulator's rollout settings judge the camera and trajectory sections (one set of bounds, the
+    simulator's), so a bad value fails here, naming its key, and never inside a unit."""
+    import sim.gl  # noqa: F401 - headless GL chosen before sim.rollout loads MuJoCo
+    from sim.rollout import RolloutConfig
+
+    camera, trajectory = recipe.camera, recipe.trajectory
+    try:
+        RolloutConfig(camera=camera.preset, width=camera.width, height=camera.height,
+                      step_spacing=trajectory.step_spacing, turn_step_deg=trajectory.turn_step_deg,
+                      horizon=trajectory.horizon)
+    except ValueError as error:
+        message = str(error)  # RolloutConfig names the field first: `horizon: must be within 1..64, got 100`
+        section = _ROLLOUT_SECTIONS.get(message.split(":")[0], "trajectory")
+        raise RecipeError(f"{section}.{message}") from None
 
 
 def parse_config(data: Any, cls: type, path: str = "") -> Any:
@@ -321,11 +356,18 @@ def load_yaml(path: str | Path) -> Any:
     """A YAML config file's data; an unreadable file or bad YAML is a one-line RecipeError."""
     path = Path(path)
     try:
-        text = path.read_text()
+        with path.open("rb") as f:
+            raw = f.read(MAX_CONFIG_BYTES + 1)  # bounded: a device or a huge file is refused, not read
     except FileNotFoundError:
         raise RecipeError(f"{path}: file not found") from None
     except OSError as error:
         raise RecipeError(f"{path}: cannot read ({error.strerror})") from None
+    if len(raw) > MAX_CONFIG_BYTES:
+        raise RecipeError(f"{path}: larger than {MAX_CONFIG_BYTES} bytes; not a recipe")
+    try:
+        text = raw.decode()
+    except UnicodeDecodeError:
+        raise RecipeError(f"{path}: not UTF-8 text") from None
     try:
         data = yaml.safe_load(text)
     except yaml.YAMLError as error:

@@ -22,7 +22,6 @@ import hashlib
 import json
 import math
 import os
-import shutil
 import struct
 from collections import Counter
 from collections.abc import Iterator, Sequence
@@ -36,7 +35,15 @@ import yaml
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.typesys import Stores, get_typestore
 
-from navdata.fsutil import remove_owned, sha256_file, write_json_atomic
+from navdata.fsutil import (
+    OutputRefused,
+    OwnedOutput,
+    claim_output,
+    claim_path,
+    remove_written,
+    sha256_file,
+    write_json_atomic,
+)
 from navdata.manifest import MANIFEST
 from navdata.plan import WorkUnit
 from navdata.recipe import Recipe, RecipeError, parse_recipe
@@ -327,19 +334,46 @@ def parse_option_pairs(pairs: Sequence[str]) -> dict[str, Any]:
     return options
 
 
-def _prepare_out(out: Path, overwrite: bool) -> Path:
-    if out.exists() and not out.is_dir():
-        raise IngestError(f"{out}: exists and is not a directory")
-    present = [p.name for p in out.iterdir()] if out.exists() else []
-    stale = [n for n in present if n.startswith(_TMP_PREFIX)]
-    others = [n for n in present if n not in stale]
-    if others and not overwrite:
-        raise IngestError(f"{out}: not empty; choose an empty --out or pass --overwrite (which replaces only what "
-                          "an ingestion writes)")
-    for name in stale:
-        shutil.rmtree(out / name, ignore_errors=True)
-    out.mkdir(parents=True, exist_ok=True)
-    return out / f"{_TMP_PREFIX}{os.getpid()}"
+def _prepare_out(out: Path, overwrite: bool) -> tuple[OwnedOutput, Path]:
+    """Claim `out` (lock held) and name this run's staging folder; an earlier ingestion's output is replaced only
+    with `overwrite`, and only what navdata wrote; staging folders a killed run left are removed."""
+    try:
+        owned = claim_output(out, "ingest-rosbag", subfolders=("data", "episodes", "ledger"))
+    except OutputRefused as error:
+        raise IngestError(str(error)) from None
+    present = sorted(p.name for p in out.iterdir())
+    for name in present:
+        if name.startswith(_TMP_PREFIX):
+            remove_written(out, under=name)  # a staging folder is ours only if the write log says so
+    earlier = [n for n in _OUTPUTS if (out / n).exists()]
+    if earlier or owned.record.get("command") != "ingest-rosbag":
+        if not overwrite:
+            owned.release()
+            raise IngestError(f"{out}: holds an earlier navdata output ({', '.join(earlier) or 'another command'}); "
+                              "choose an empty --out or pass --overwrite (which replaces only what navdata wrote)")
+        owned.reset("ingest-rosbag")
+    tmp = out / f"{_TMP_PREFIX}{os.getpid()}"
+    claim_path(tmp, tree_pattern=".*")  # the staging folder is wholly ours: its name is this run's
+    return owned, tmp
+
+
+def _publish(tmp: Path, out: Path) -> None:
+    """Move the staged outputs into `out` file by file, each logged as ours first; the manifest moves last."""
+    files = sorted((p for name in _OUTPUTS[:-1] if (tmp / name).exists()
+                    for p in ([tmp / name] if (tmp / name).is_file() else (tmp / name).rglob("*")) if p.is_file()),
+                   key=lambda p: p.as_posix())
+    for source in [*files, tmp / MANIFEST]:
+        target = out / source.relative_to(tmp)
+        claim_path(target)
+        target.parent.mkdir(parents=True, exist_ok=True)
+        os.replace(source, target)
+
+
+def _bag_path(path: Path) -> Path:
+    try:
+        return path.resolve()
+    except (RuntimeError, OSError) as error:  # RuntimeError: a loop of symbolic links
+        raise IngestError(f"{path}: cannot resolve the bag path ({error})") from None
 
 
 def ingest(bags: Sequence[Path], out: Path, options: IngestOptions, *, overwrite: bool = False,
@@ -360,15 +394,15 @@ def ingest(bags: Sequence[Path], out: Path, options: IngestOptions, *, overwrite
         if bgr is None:
             raise IngestError(f"{options.goal_image}: not a readable image")
         goal_image = _shrink(bgr[..., ::-1], options.max_side)
-    paths = [Path(b).resolve() for b in bags]
+    paths = [_bag_path(Path(b)) for b in bags]
     for path in paths:
         if not path.exists():
             raise IngestError(f"{path}: bag not found")
     if len(set(paths)) != len(paths):
         raise IngestError("a bag is named twice")
     out = Path(out).resolve()
-    created = not out.exists()
-    tmp = _prepare_out(out, overwrite)
+    owned, tmp = _prepare_out(out, overwrite)
+    published = False
     try:
         episodes, records = [], []
         for path in paths:
@@ -385,11 +419,11 @@ def ingest(bags: Sequence[Path], out: Path, options: IngestOptions, *, overwrite
             "think_triggers": "episode_start, stop and branch (turn decisions) from motion; interval fill",
         }}
         write_json_atomic(tmp / MANIFEST, manifest)
-        remove_owned(out, _OUTPUTS)  # replace only what an ingestion writes; the manifest moves last
-        for name in _OUTPUTS:
-            os.replace(tmp / name, out / name)
+        _publish(tmp, out)
+        published = True
     finally:
-        shutil.rmtree(tmp, ignore_errors=True)
-        if created and not any(out.iterdir()):
-            out.rmdir()  # a failed ingestion into a new folder leaves nothing
+        remove_written(out, under=tmp.name)
+        if not published and owned.fresh:
+            owned.discard()  # a failed ingestion into a new folder leaves nothing
+        owned.release()
     return json.loads((out / MANIFEST).read_text())

@@ -28,11 +28,12 @@ from typing import Any
 import cv2
 import numpy as np
 
-from navdata.fsutil import sha256_file
+from navdata.fsutil import parse_json, read_text_capped, sha256_file
 from navdata.shards import encode_jpeg
 
 LLAVA_VIDEO, VIDEO_R1, SCANQA = "llava_video_178k", "video_r1", "scanqa"
 IMAGE_SUFFIXES = (".jpg", ".jpeg", ".png")
+MAX_ANNOTATION_BYTES = 4 << 30  # LLaVA-Video-178K's largest annotation file is a few hundred megabytes
 _MEDIA_TOKENS = re.compile(r"<(?:image|video)>\s*")
 _VIDEO_R1_TYPES = ("multiple choice", "numerical", "OCR", "free-form", "regression")
 # FFmpeg's own log lines for a corrupt video would only repeat what the drop ledger records
@@ -180,22 +181,24 @@ def load_rows(path: Path) -> list[Any]:
     """The rows of an annotation file: a JSON list, or JSON Lines (`.jsonl`), where an unparsable line becomes a
     `_BadLine` row (dropped with reason `bad_json`). A `.json` file that is not JSON is an AnnotationFileError."""
     try:
-        text = path.read_text(encoding="utf-8")
+        text = read_text_capped(path, MAX_ANNOTATION_BYTES)
     except OSError as error:
         raise AnnotationFileError(f"{path}: cannot read the annotation file ({error.strerror})") from None
     except UnicodeDecodeError:
         raise AnnotationFileError(f"{path}: annotation file is not UTF-8 text") from None
+    except ValueError as error:
+        raise AnnotationFileError(str(error)) from None
     if path.suffix.lower() == ".jsonl":
         rows: list[Any] = []
         for number, line in enumerate(text.splitlines(), 1):
             if line.strip():
                 try:
-                    rows.append(json.loads(line))
+                    rows.append(parse_json(line))
                 except json.JSONDecodeError as error:
                     rows.append(_BadLine(number, error.msg))
         return rows
     try:
-        data = json.loads(text)
+        data = parse_json(text)
     except json.JSONDecodeError as error:
         raise AnnotationFileError(f"{path}: invalid JSON at line {error.lineno} ({error.msg})") from None
     if not isinstance(data, list):
@@ -275,9 +278,15 @@ class QAAdapter:
 
     def media(self, relative: str, read: Callable[[Path], tuple[tuple[bytes, ...], tuple[float, ...]]]
               ) -> tuple[tuple[bytes, ...], tuple[float, ...]]:
+        root = self.media_root.resolve()
         path = (self.media_root / relative).resolve()
-        if not path.is_relative_to(self.media_root.resolve()):
+        if not path.is_relative_to(root):
             raise _RowError("bad_row", f"media path {relative!r} leaves the media root")
+        if path.is_dir():  # every frame file too: a link inside a frame folder may point anywhere
+            for file in _frame_files(path):
+                if not file.resolve().is_relative_to(root):
+                    raise _RowError("bad_row", f"frame {file.relative_to(path).as_posix()!r} of {relative!r} "
+                                               "leaves the media root")
         frames = read(path)
         self._use(path)
         return frames

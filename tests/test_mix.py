@@ -168,7 +168,7 @@ def test_same_spec_same_hash_and_the_seed_matters(mixed: Path, sources: dict[str
     other = mix(parse_mix(spec_data(sources, seed=4)), tmp_path / "other").manifest
     assert other["content_hash"] != first["content_hash"]
     assert [s["rows_drawn"] for s in other["sources"]] == [s["rows_drawn"] for s in first["sources"]]
-    with pytest.raises(MixError, match="not empty"):
+    with pytest.raises(MixError, match="holds an earlier navdata output"):
         mix(parse_mix(spec_data(sources)), tmp_path / "again")
     capped = mix(parse_mix(spec_data(sources, sources=[{"name": "nav", "kind": "nav", "path": str(sources["nav"]),
                                                          "cap": 10}])), tmp_path / "again", overwrite=True)

@@ -75,7 +75,7 @@ def _decode(image: dict) -> np.ndarray:
 
 def test_ingestion_is_a_verified_build_that_datasets_loads(ingested: Path, tmp_path: Path) -> None:
     manifest = verify(ingested)  # the build's own verifier: hashes, counts, stage flow, ledger
-    assert sorted(p.name for p in ingested.iterdir()) == ["README.md", "data", "episodes", "ledger",
+    assert sorted(p.name for p in ingested.iterdir()) == [".navdata", "README.md", "data", "episodes", "ledger",
                                                           "manifest.json"]
     assert manifest["dataset"]["episodes"] == 5 and manifest["dataset"]["splits"].keys() == {"train"}
     loaded = datasets.load_dataset(str(ingested), cache_dir=str(tmp_path / "cache"))["train"]
@@ -157,7 +157,7 @@ def test_same_bags_same_content_hash(bags: dict[str, Path], server: VLMServer, t
     order = [bags[k] for k in ("ros1_bgr8", "ros2_jpeg", "ros2_rgb8", "ros1_jpeg", "ros2_mono8")]
     again = ingest(order, tmp_path / "again", options)
     assert again["content_hash"] == json.loads((ingested / "manifest.json").read_text())["content_hash"]
-    with pytest.raises(IngestError, match="not empty"):
+    with pytest.raises(IngestError, match="holds an earlier navdata output"):
         ingest(order, tmp_path / "again", options)
     replaced = ingest(order[:1], tmp_path / "again", options, overwrite=True)
     assert replaced["dataset"]["episodes"] == 1 and verify(tmp_path / "again")
