@@ -60,6 +60,14 @@ class StepFacts:
     goal_visible: bool
     goal_distance: float  # geodesic metres to the goal (tracking: Euclidean to the target)
     distractor_distance: float = math.inf  # tracking: nearest look-alike person, metres
+    # what the expert knew: searched rooms where the goal did not show up, the room it heads for and why (exploring
+    # expert: "start", "prior", "nearest", "goal_seen", "exhausted"), doorways it went through ("a>b") and doorways of
+    # visited rooms into rooms not visited yet
+    rooms_ruled_out: tuple[str, ...] = ()
+    next_room: str = ""
+    search_reason: str = ""
+    exits_taken: tuple[str, ...] = ()
+    exits_open: tuple[str, ...] = ()
 
 
 @dataclass

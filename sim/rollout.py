@@ -6,11 +6,13 @@
 from __future__ import annotations
 
 import math
+import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 
 import numpy as np
 
+from sim.explore import Explorer, SearchFacts
 from sim.geometry import to_robot_frame as to_robot_frame  # re-exported for the evaluator
 from sim.geometry import trajectory_labels, wrap
 from sim.layout import Layout, SceneConfig, generate_layout
@@ -20,6 +22,7 @@ from sim.nmpc import NMPCConfig, unicycle_step
 from sim.planning import Field, NavGrid, arc_lengths, drive_poses, turn_towards
 from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepFacts
 from sim.tasks import FOLLOW_GAP, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
+from sim.visibility import VisibilityConfig
 from sim.world import World
 
 MIN_FOLLOW_DISTANCE = 1.2  # metres; the tracking benchmark counts < 0.5 m as a collision, < 1 m as no success
@@ -44,6 +47,8 @@ class RolloutConfig:
     # share of the frame an object's (or person's) visible pixels must cover to be named as visible or to count as
     # the goal in view: 1 % is about 160 px at 128x128, so a sliver at the frame's edge is not "the sofa"
     visible_fraction: float = 0.01
+    visibility: VisibilityConfig = field(default_factory=VisibilityConfig)  # how those shares are measured
+    explore_share: float = 0.0  # goal tasks: the share of episodes the exploring expert demonstrates
 
     def __post_init__(self) -> None:
         if self.camera not in CAMERA_PRESETS:
@@ -61,6 +66,8 @@ class RolloutConfig:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
                 raise ValueError(f"{name}: must be a positive number, got {value}")
+        if not 0.0 <= self.explore_share <= 1.0:
+            raise ValueError(f"explore_share: must be within 0..1, got {self.explore_share}")
         if not 0.0 < self.visible_fraction < MAX_VIEW_FRACTION:
             raise ValueError(f"visible_fraction: must be within (0, {MAX_VIEW_FRACTION}), got {self.visible_fraction}")
         for name in ("max_steps", "max_track_steps"):
@@ -94,7 +101,7 @@ class Scene:
         layout = generate_layout(seed, scene or SceneConfig())
         grid = NavGrid(layout, CAMERA_PRESETS[rollout.camera].radius)
         reachable = grid.largest_component()
-        world = World(layout, rollout.camera, rollout.width, rollout.height)
+        world = World(layout, rollout.camera, rollout.width, rollout.height, rollout.visibility)
         return cls(seed, layout, grid, reachable, goal_instances(layout, grid, reachable), world)
 
     @property
@@ -219,29 +226,59 @@ def place_people(world: World, spec: EpisodeSpec, k: int) -> None:
         world.set_person(person.slot, float(x), float(y), float(yaw))
 
 
+def _exits(layout: Layout, visited: list[str]) -> tuple[str, ...]:
+    """Doorways of visited rooms into rooms not visited yet ("from>to"), in a stable order."""
+    out = []
+    for room_id in visited:
+        for door in layout.doors_of(room_id):
+            other = door.rooms[1] if door.rooms[0] == room_id else door.rooms[0]
+            if other not in visited:
+                out.append(f"{room_id}>{other}")
+    return tuple(sorted(set(out)))
+
+
+def explorer_for(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig) -> Explorer:
+    """The exploring expert of an episode, its turning direction seeded by the episode id."""
+    hfov = CAMERA_PRESETS[cfg.camera].hfov_deg
+    rng = np.random.default_rng(zlib.crc32(spec.episode_id.encode()))
+    return Explorer(scene.layout, scene.grid, scene.reachable, spec.goal.category, cfg.step_spacing, cfg.turn_step,
+                    math.ceil((360.0 - hfov) / cfg.turn_step_deg), rng)
+
+
 def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str = "train") -> Episode:
-    """Render the expert's episode: frames, poses, labels and privileged facts per step."""
+    """Render the expert's episode: frames, poses, labels and privileged facts per step.
+
+    The exploring expert's poses grow leg by leg while it renders them, because what it does next depends on
+    whether the goal is in view (at the visibility threshold) in the frame it just saw.
+    """
     world = scene.world
     stage_people(world, spec)
     tracking = spec.task == "track"
+    explorer = explorer_for(scene, spec, cfg) if not tracking and spec.expert == "explore" else None
     if tracking:
         poses = track_expert_poses(spec, cfg)
+    elif explorer is not None:
+        poses = [spec.start]
     else:
         poses = plan_goal_poses(scene, spec.start, spec.goal.instance_ids, cfg)
     limit = cfg.max_track_steps if tracking else cfg.max_steps
-    finished = len(poses) <= limit
-    poses = poses[:limit]
     metric = None if tracking else scene.goal_field(spec.goal.instance_ids)
     goal_ids = set(spec.goal.instance_ids)
-    labels = trajectory_labels(poses, cfg.horizon)
-    steps, visited = [], []
+    frames, visited, taken = [], [], []
+    search = SearchFacts()
+    goal_seen_at, fallback = None, False
     n_objects = len(scene.layout.instances)
-    for k, pose in enumerate(poses):
+    k = 0
+    while k < min(len(poses), limit):
+        pose = poses[k]
         place_people(world, spec, k)
         rgb, depth, seg = world.render(pose, depth=cfg.depth)
         visible = world.visible(pose, seg, cfg.visible_fraction)
         room = scene.layout.room_at(pose.x, pose.y)
         room_id = room.room_id if room else "outside"
+        previous = frames[-1][2].room_id if frames else room_id
+        if room_id != previous and "outside" not in (room_id, previous):
+            taken.append(f"{previous}>{room_id}")
         if room_id not in visited:
             visited.append(room_id)
         if tracking:
@@ -256,14 +293,36 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
             goal_distance = scene.grid.distance(metric, pose.x, pose.y)
             goal_visible = any(v.instance_id in goal_ids for v in visible)
             distractor = math.inf
+        if explorer is not None and goal_seen_at is None:
+            if goal_visible:  # from here on it knows where the goal is
+                goal_seen_at = k
+                search = SearchFacts(tuple(explorer.searched), search.rooms_ruled_out, "", "goal_seen")
+                poses = poses[:k + 1] + plan_goal_poses(scene, pose, spec.goal.instance_ids, cfg)[1:]
+            elif k == len(poses) - 1:
+                leg = explorer.next_leg(pose)
+                search = explorer.facts
+                if not leg:  # searched everywhere without the goal ever in view: drive to it (recorded)
+                    fallback = True
+                    leg = plan_goal_poses(scene, pose, spec.goal.instance_ids, cfg)[1:]
+                poses += leg
         facts = StepFacts(room_id, room.room_type if room else "outside", tuple(visited),
                           scene.room_exits(room_id), scene.in_doorway(pose.x, pose.y), visible, goal_visible,
-                          round(float(goal_distance), 4), round(float(distractor), 4))
-        steps.append(Step(k, round(k * cfg.step_dt, 4), pose, rgb, labels[k], k == len(poses) - 1, facts, depth))
+                          round(float(goal_distance), 4), round(float(distractor), 4), search.rooms_ruled_out,
+                          search.next_room, search.reason, tuple(taken), _exits(scene.layout, visited))
+        frames.append((rgb, depth, facts))
+        k += 1
+    finished = len(poses) <= limit
+    poses = poses[:len(frames)]
+    labels = trajectory_labels(poses, cfg.horizon)
+    steps = [Step(k, round(k * cfg.step_dt, 4), pose, rgb, labels[k], k == len(poses) - 1, facts, depth)
+             for k, (pose, (rgb, depth, facts)) in enumerate(zip(poses, frames, strict=True))]
     d0 = steps[0].facts.goal_distance
-    info = {"expert_finished": finished, "people": [
+    info = {"expert": "tracking" if tracking else spec.expert, "expert_finished": finished, "people": [
         {"slot": p.slot, "role": p.role, "shirt": p.shirt, "pants": p.pants, "garment": p.garment}
         for p in spec.people]}
+    if explorer is not None:
+        info["search"] = {"goal_seen_at": goal_seen_at, "rooms_searched": list(explorer.searched),
+                          "fallback": fallback}
     goal = spec.goal
     if spec.task == "imagenav":
         goal = with_goal_image(scene, spec)
@@ -311,6 +370,10 @@ def make_specs(scene: Scene, task: str, count: int, seed: int, cfg: RolloutConfi
         except EpisodeUnavailable:
             continue
         made += 1
+        # the expert is drawn apart from the spec's own stream, so the share leaves every episode's spec unchanged
+        if task != "track" and np.random.default_rng([scene.seed, seed, TASKS.index(task), index, 1]).random() \
+                < cfg.explore_share:
+            spec.expert = "explore"
         yield spec
 
 

@@ -26,6 +26,7 @@ OVON_SEEN = ("chair", "bed", "sofa", "toilet", "tv_monitor", "plant", "table", "
 OVON_UNSEEN = ("lamp", "washing_machine", "microwave", "trash_bin")
 MIN_START_DISTANCE = 1.5  # metres; habitat's OVON uses 1-30 m
 MAX_START_DISTANCE = 30.0
+EXPERTS = ("shortest", "explore")
 FOLLOW_GAP = 2.0  # the tracking expert keeps this far behind the target, along its path
 ARRIVAL_PAUSE_S = 2.0  # the target stands this long at the end of its route
 
@@ -56,6 +57,7 @@ class EpisodeSpec:
     people: list[PersonSpec] = field(default_factory=list)
     follow_route: np.ndarray | None = None  # tracking: (N, 2) route from the robot's start through the target's
     follow_offset: float = 0.0  # tracking: arc length of the target's start along follow_route
+    expert: str = "shortest"  # goal tasks: "shortest" (knows where the goal is) or "explore" (searches for it)
 
 
 OBJECT_TEMPLATES = (
