@@ -13,6 +13,9 @@ tasks:
   imagenav: {share: 0.20}
   track: {share: 0.30}
 camera: {preset: habitat, width: 128, height: 128}
+# half the goal episodes explore (search rooms by object-room priors until the goal is in view), half drive the
+# shortest path: the demo shows both, and the revisit / ruled-out-room facts only exist in exploring episodes
+expert: {shortest: 0.5, explore: 0.5}
 trajectory: {step_spacing: 0.25, turn_step_deg: 30.0, horizon: 8}
 think:
   target_ratio: 0.16

@@ -15,6 +15,10 @@ tasks:
   imagenav: {share: 0.20}
   track: {share: 0.30}
 camera: {preset: habitat, width: 128, height: 128}
+# 40 % of the goal episodes explore: Habitat-Web (Ramrakhya et al., 2022) found agents cloned from exploring
+# demonstrations beat those cloned from shortest paths, and only searching episodes give the memory something to
+# hold ("I have already checked the kitchen"); the shortest-path majority keeps enough efficient, SPL-like driving
+expert: {shortest: 0.6, explore: 0.4}
 trajectory: {step_spacing: 0.25, turn_step_deg: 30.0, horizon: 8}
 think:
   target_ratio: 0.16

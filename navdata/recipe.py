@@ -23,6 +23,7 @@ from filters import filter_class, filter_names
 from sim.layout import SceneConfig
 from sim.mjcf import CAMERA_PRESETS as SIM_CAMERAS
 from sim.records import TASK_SPLITS, TASKS
+from sim.tasks import EXPERTS, VISIBLE_FRACTION
 
 THINK_TRIGGERS = (
     "episode_start",
@@ -87,6 +88,7 @@ class CameraSpec:
     preset: str = "habitat"
     width: int = 224
     height: int = 224
+    visible_fraction: float = VISIBLE_FRACTION  # share of the frame an object needs to be named as visible
 
     def __post_init__(self) -> None:  # the size bounds are the simulator's: see _check_rollout
         _check(self.preset in CAMERA_PRESETS, f"preset: must be one of {', '.join(CAMERA_PRESETS)}")
@@ -184,9 +186,15 @@ class Recipe:
     shards: ShardSpec = field(default_factory=ShardSpec)
     work: WorkSpec = field(default_factory=WorkSpec)
     limit_episodes: int | None = None  # cap on the total episodes (the CLI's --limit-episodes)
+    # goal tasks: the share of episodes each expert demonstrates (shortest path, or exploring until the goal is seen)
+    expert: dict[str, float] = field(default_factory=lambda: {"shortest": 1.0})
 
     def __post_init__(self) -> None:
         _check(bool(self.name), "name: must not be empty")
+        for name, share in self.expert.items():
+            _check(name in EXPERTS, f"expert.{name}: unknown expert (known: {', '.join(EXPERTS)})")
+            _check(math.isfinite(share) and share >= 0, f"expert.{name}: must be >= 0")
+        _check(sum(self.expert.values()) > 0, "expert: the shares must add up to more than 0")
         _check(1 <= self.episodes_per_scene <= MAX_EPISODES_PER_SCENE,
                f"episodes_per_scene: must be in [1, {MAX_EPISODES_PER_SCENE}]")
         _check(bool(self.tasks), "tasks: name at least one task")
@@ -197,6 +205,11 @@ class Recipe:
         units = self.scenes.count * len(self.tasks) * math.ceil(self.episodes_per_scene / self.work.episodes_per_unit)
         _check(units <= MAX_UNITS, f"work.episodes_per_unit: the plan would have {units} work units, over the limit "
                f"of {MAX_UNITS}; raise episodes_per_unit")
+
+    @property
+    def explore_share(self) -> float:
+        """The share of goal-task episodes the exploring expert demonstrates."""
+        return self.expert.get("explore", 0.0) / sum(self.expert.values())
 
 
 # ---------------------------------------------------------------------------------------------------------------
@@ -321,8 +334,8 @@ def parse_recipe(data: Any) -> Recipe:
     return recipe
 
 
-_ROLLOUT_SECTIONS = {"width": "camera", "height": "camera", "step_spacing": "trajectory",
-                     "turn_step_deg": "trajectory", "horizon": "trajectory"}
+_ROLLOUT_SECTIONS = {"width": "camera", "height": "camera", "visible_fraction": "camera",
+                     "step_spacing": "trajectory", "turn_step_deg": "trajectory", "horizon": "trajectory"}
 
 
 def _check_rollout(recipe: Recipe) -> None:
@@ -334,8 +347,8 @@ def _check_rollout(recipe: Recipe) -> None:
     camera, trajectory = recipe.camera, recipe.trajectory
     try:
         RolloutConfig(camera=camera.preset, width=camera.width, height=camera.height,
-                      step_spacing=trajectory.step_spacing, turn_step_deg=trajectory.turn_step_deg,
-                      horizon=trajectory.horizon)
+                      visible_fraction=camera.visible_fraction, step_spacing=trajectory.step_spacing,
+                      turn_step_deg=trajectory.turn_step_deg, horizon=trajectory.horizon)
     except ValueError as error:
         message = str(error)  # RolloutConfig names the field first: `horizon: must be within 1..64, got 100`
         section = _ROLLOUT_SECTIONS.get(message.split(":")[0], "trajectory")

@@ -50,7 +50,7 @@ def sim_episodes(recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
         rollout=RolloutConfig(
             camera=camera.preset, width=camera.width, height=camera.height, depth=False,
             step_spacing=trajectory.step_spacing, turn_step_deg=trajectory.turn_step_deg,
-            horizon=trajectory.horizon,
+            horizon=trajectory.horizon, visible_fraction=camera.visible_fraction, explore_share=recipe.explore_share,
         ),
         task_split=unit.task_split,
         split=unit.split,

@@ -21,7 +21,7 @@ from sim.mjcf import CAMERA_PRESETS
 from sim.nmpc import NMPCConfig, unicycle_step
 from sim.planning import Field, NavGrid, arc_lengths, drive_poses, turn_towards
 from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepFacts
-from sim.tasks import FOLLOW_GAP, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
+from sim.tasks import FOLLOW_GAP, VISIBLE_FRACTION, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
 from sim.visibility import VisibilityConfig
 from sim.world import World
 
@@ -44,9 +44,7 @@ class RolloutConfig:
     max_steps: int = 500
     max_track_steps: int = 300
     track_speed: float = 1.2  # the tracking expert's top speed, m/s
-    # share of the frame an object's (or person's) visible pixels must cover to be named as visible or to count as
-    # the goal in view: 1 % is about 160 px at 128x128, so a sliver at the frame's edge is not "the sofa"
-    visible_fraction: float = 0.01
+    visible_fraction: float = VISIBLE_FRACTION  # share of the frame that counts as visible (objects, goal, target)
     visibility: VisibilityConfig = field(default_factory=VisibilityConfig)  # how those shares are measured
     explore_share: float = 0.0  # goal tasks: the share of episodes the exploring expert demonstrates
 

@@ -27,6 +27,9 @@ OVON_UNSEEN = ("lamp", "washing_machine", "microwave", "trash_bin")
 MIN_START_DISTANCE = 1.5  # metres; habitat's OVON uses 1-30 m
 MAX_START_DISTANCE = 30.0
 EXPERTS = ("shortest", "explore")
+# share of the frame an object's (or person's) visible pixels must cover to be named as visible or to count as the
+# goal in view: 1 % is about 160 px at 128x128, so a sliver at the frame's edge is not "the sofa"
+VISIBLE_FRACTION = 0.01
 FOLLOW_GAP = 2.0  # the tracking expert keeps this far behind the target, along its path
 ARRIVAL_PAUSE_S = 2.0  # the target stands this long at the end of its route
 

@@ -61,6 +61,10 @@ def test_full_scale_recipe_has_the_papers_scale() -> None:
         ("annotator", {"name": "privileged", "options": {"verbosity": 3}}, "annotator.options.verbosity: unknown"),
         ("tasks.ovon", {"share": 1, "task_split": "rare"}, "tasks.ovon.task_split: must be one of"),
         ("shards.jpeg_quality", True, "shards.jpeg_quality: must be an integer"),
+        ("expert", {"greedy": 1.0}, "expert.greedy: unknown expert"),
+        ("expert", {"explore": -0.5, "shortest": 1.0}, "expert.explore: must be >= 0"),
+        ("expert", {"explore": 0.0}, "expert: the shares must add up to more than 0"),
+        ("camera.visible_fraction", 0.5, "camera.visible_fraction: must be within"),
     ],
 )
 def test_bad_values_name_the_key_path(path: str, value: object, message: str) -> None:
@@ -68,6 +72,12 @@ def test_bad_values_name_the_key_path(path: str, value: object, message: str) ->
         parse_recipe(_with(path, value))
     assert str(caught.value).startswith(message)
     assert "\n" not in str(caught.value)
+
+
+def test_expert_shares_become_the_exploring_share() -> None:
+    assert parse_recipe(BASE).explore_share == 0.0
+    assert parse_recipe(_with("expert", {"shortest": 3, "explore": 1})).explore_share == pytest.approx(0.25)
+    assert parse_recipe(_with("expert", {"explore": 2})).explore_share == 1.0
 
 
 def test_missing_required_key() -> None:
