@@ -14,7 +14,7 @@ import time
 from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, TypeVar
+from typing import TYPE_CHECKING, Any, TypeVar
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -28,8 +28,23 @@ from navdata.shards import EPISODE_SCHEMA, STEP_SCHEMA, episode_row, step_table
 from navdata.stages import Labeling, StepExpansion, ThinkSelection
 from sim.records import Episode
 
+if TYPE_CHECKING:  # sim.rollout loads MuJoCo, which must wait for sim.gl.configure
+    from sim.rollout import RolloutConfig
+
 EpisodeSource = Callable[[Recipe, WorkUnit], Iterable[Episode]]
 T = TypeVar("T")
+
+
+def rollout_config(recipe: Recipe) -> RolloutConfig:
+    """What the recipe asks of each rollout; depth is never stored, so never rendered."""
+    from sim.rollout import RolloutConfig
+
+    camera, trajectory = recipe.camera, recipe.trajectory
+    return RolloutConfig(
+        camera=camera.preset, width=camera.width, height=camera.height, depth=False,
+        step_spacing=trajectory.step_spacing, turn_step_deg=trajectory.turn_step_deg, horizon=trajectory.horizon,
+        visible_fraction=camera.visible_fraction, explore_share=recipe.explore_share,
+    )
 
 
 def sim_episodes(recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
@@ -38,20 +53,16 @@ def sim_episodes(recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
 
     configure(threads=1)
     from sim.layout import SceneConfig
-    from sim.rollout import RolloutConfig, rollout_episodes
+    from sim.rollout import rollout_episodes
 
-    scenes, camera, trajectory = recipe.scenes, recipe.camera, recipe.trajectory
+    scenes = recipe.scenes
     yield from rollout_episodes(
         unit.scene_seed,
         unit.task,
         unit.count,
         seed=unit.seed,
         scene=SceneConfig(scenes.min_rooms, scenes.max_rooms, scenes.room_min_size, scenes.room_max_size),
-        rollout=RolloutConfig(
-            camera=camera.preset, width=camera.width, height=camera.height, depth=False,
-            step_spacing=trajectory.step_spacing, turn_step_deg=trajectory.turn_step_deg,
-            horizon=trajectory.horizon, visible_fraction=camera.visible_fraction, explore_share=recipe.explore_share,
-        ),
+        rollout=rollout_config(recipe),
         task_split=unit.task_split,
         split=unit.split,
     )

@@ -101,7 +101,7 @@ def build_mjcf(layout: Layout, camera: CameraPreset, width: int, height: int) ->
   <compiler angle="radian"/>
   <statistic extent="1" center="0 0 0"/>  <!-- znear/zfar below are relative to the extent: metres with 1 -->
   <visual>
-    <global offwidth="{max(width, 640)}" offheight="{max(height, 480)}"/>
+    <global offwidth="{width}" offheight="{height}"/>  <!-- the frame alone: llvmpipe clears all of it per pass -->
     <quality offsamples="0" shadowsize="0" numslices="12" numstacks="6" numquads="1"/>
     <headlight ambient="0.42 0.42 0.42" diffuse="0.38 0.38 0.38" specular="0 0 0"/>
     <map znear="0.02" zfar="50"/>

@@ -12,14 +12,18 @@ from sim.layout import Layout
 from sim.metrics import MIN_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS, PARKED_Z, PERSON_SLOTS, CameraPreset, build_mjcf
 from sim.records import Pose, VisibleInstance, wrap
+from sim.visibility import RayGrid, VisibilityConfig, segmentation_labels
 
 MIN_VISIBLE_FRACTION = MIN_VIEW_FRACTION  # one threshold for "visible" everywhere: about 100 px at 224x224
+HIDDEN_GROUP = 5  # a geom group MjvOption does not draw by default
+RAY_CUTOFF = 50.0  # metres, the far clipping plane: rays see what the camera sees
 
 
 class World:
     """One scene, one camera. Rendering is deterministic: same state, same bytes."""
 
-    def __init__(self, layout: Layout, camera: str = "habitat", width: int = 224, height: int = 224):
+    def __init__(self, layout: Layout, camera: str = "habitat", width: int = 224, height: int = 224,
+                 visibility: VisibilityConfig | None = None):
         if camera not in CAMERA_PRESETS:
             raise ValueError(f"unknown camera preset {camera!r} (choose from {', '.join(CAMERA_PRESETS)})")
         if width < 16 or height < 16 or width > 2048 or height > 2048:
@@ -29,7 +33,18 @@ class World:
         self.width, self.height = width, height
         self.model = mujoco.MjModel.from_xml_string(build_mjcf(layout, self.camera, width, height))
         self.data = mujoco.MjData(self.model)
-        self._renderer: mujoco.Renderer | None = None
+        self.visibility = visibility or VisibilityConfig()
+        self._gl: mujoco.GLContext | None = None
+        self._mjr: mujoco.MjrContext | None = None
+        self._scene = mujoco.MjvScene(self.model, maxgeom=10000)
+        self._option = mujoco.MjvOption()
+        self._camera = mujoco.MjvCamera()
+        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED.value
+        self._camera.fixedcamid = self.model.camera("head").id
+        self._rect = mujoco.MjrRect(0, 0, width, height)
+        half_y = math.radians(float(self.model.cam_fovy[self._camera.fixedcamid])) / 2
+        half_x = math.atan(math.tan(half_y) * width / height)
+        self._half_fov = ((math.cos(half_x), math.sin(half_x)), (math.cos(half_y), math.sin(half_y)))
         self._robot_mocap = self.model.body_mocapid[self.model.body("robot").id]
         self._person_mocap = [self.model.body_mocapid[self.model.body(f"person/{k}").id]
                               for k in range(PERSON_SLOTS)]
@@ -43,19 +58,28 @@ class World:
         for k in range(PERSON_SLOTS):
             body_label[self.model.body(f"person/{k}").id] = len(layout.instances) + k
         self._geom_label = np.append(body_label[self.model.geom_bodyid], -1)  # index -1 (background) -> -1
+        self._ray_grids: dict[VisibilityConfig, RayGrid] = {}
         self._centers = np.array([[i.x, i.y] for i in layout.instances] + [[0.0, 0.0]] * PERSON_SLOTS)
         self.park_everyone()
 
-    @property
-    def renderer(self) -> mujoco.Renderer:
-        if self._renderer is None:
-            self._renderer = mujoco.Renderer(self.model, self.height, self.width)
-        return self._renderer
+    def _context(self) -> mujoco.MjrContext:
+        """The GL context and its MuJoCo render context, made on first use and current on return."""
+        if self._mjr is None:
+            self._gl = mujoco.GLContext(self.width, self.height)
+            self._gl.make_current()
+            self._mjr = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
+            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr)
+            self._mjr.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
+        else:
+            self._gl.make_current()
+        return self._mjr
 
     def close(self) -> None:
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
+        if self._mjr is not None:
+            self._gl.make_current()
+            self._mjr.free()
+            self._gl.free()
+            self._mjr = self._gl = None
 
     def __enter__(self) -> World:
         return self
@@ -92,26 +116,76 @@ class World:
     # --- sensing -----------------------------------------------------------------------------------------
     def render(self, pose: Pose, depth: bool = False, segmentation: bool = True
                ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
-        """RGB (H, W, 3) uint8, optional depth (H, W) float32 metres, optional label image (H, W) int32."""
+        """RGB (H, W, 3) uint8, optional depth (H, W) float32 metres, optional label image on the visibility grid.
+
+        One scene update serves every pass; the label image is `self.visibility`'s (rows, cols) grid, full
+        resolution only when it asks for it, so a step costs about one RGB frame.
+        """
         self.set_robot(pose)
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
-        r = self.renderer
-        r.update_scene(self.data, camera="head")
-        rgb = r.render().copy()
-        depth_img = None
-        if depth:
-            r.enable_depth_rendering()
-            depth_img = r.render().astype(np.float32)
-            r.disable_depth_rendering()
-        labels = None
-        if segmentation:
-            r.enable_segmentation_rendering()
-            seg = r.render()
-            r.disable_segmentation_rendering()
-            geom = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
-            labels = self._geom_label[geom].astype(np.int32)
-        return rgb, depth_img, labels
+        con = self._context()
+        # llvmpipe's cost is per geom drawn: hand the scene only geoms whose bounding sphere meets the view
+        # frustum (about a third of an apartment's). Those outside add no pixel, so the frames are the same bytes.
+        groups = self.model.geom_group.copy()
+        self.model.geom_group[~self._in_view()] = HIDDEN_GROUP
+        try:
+            mujoco.mjv_updateScene(self.model, self.data, self._option, None, self._camera,
+                                   mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
+        finally:
+            self.model.geom_group[:] = groups
+        rgb = np.empty((self.height, self.width, 3), dtype=np.uint8)
+        mujoco.mjr_render(self._rect, self._scene, con)
+        mujoco.mjr_readPixels(rgb, None, self._rect, con)
+        rgb = rgb[::-1].copy()  # GL rows run bottom-up
+        depth_img = self._depth(con) if depth else None
+        return rgb, depth_img, self.label_image() if segmentation else None
+
+    def _in_view(self) -> np.ndarray:
+        """Per geom: may its bounding sphere reach into the camera's view frustum (conservative)."""
+        cam = self._camera.fixedcamid
+        local = (self.data.geom_xpos - self.data.cam_xpos[cam]) @ self.data.cam_xmat[cam].reshape(3, 3)
+        ahead, radius = -local[:, 2], self.model.geom_rbound  # the camera looks along its -z axis
+        (cos_x, sin_x), (cos_y, sin_y) = self._half_fov
+        return ((radius == 0) | (ahead + radius > 0)
+                & (np.abs(local[:, 0]) * cos_x - ahead * sin_x <= radius)
+                & (np.abs(local[:, 1]) * cos_y - ahead * sin_y <= radius))
+
+    def label_image(self, visibility: VisibilityConfig | None = None) -> np.ndarray:
+        """The label image (-1: walls, floors, nothing) of the state last rendered, measured as `visibility`
+        (default: this world's own) says; other settings serve to check one against another."""
+        visibility = visibility or self.visibility
+        cols, rows = visibility.grid(self.width, self.height)
+        if visibility.method == "rays":
+            if visibility not in self._ray_grids:
+                self._ray_grids[visibility] = RayGrid(self.model, self._camera.fixedcamid, cols, rows, self.width,
+                                                      self.height, self._option.geomgroup)
+            return self._ray_grids[visibility].labels(self.data, self._geom_label, RAY_CUTOFF)
+        pixels = np.empty((rows, cols, 3), dtype=np.uint8)
+        self._id_pass(mujoco.MjrRect(0, 0, cols, rows), self._context(), pixels, None)
+        return segmentation_labels(pixels, self._scene, self._geom_label)
+
+    def _id_pass(self, rect: mujoco.MjrRect, con: mujoco.MjrContext, rgb: np.ndarray | None,
+                 depth: np.ndarray | None) -> None:
+        """Draw the scene in segmentation colours (exact ids, exact depth far away) and read it back."""
+        flags = self._scene.flags
+        flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
+        try:
+            mujoco.mjr_render(rect, self._scene, con)
+            mujoco.mjr_readPixels(rgb, depth, rect, con)
+        finally:
+            flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 0
+
+    def _depth(self, con: mujoco.MjrContext) -> np.ndarray:
+        """Metric depth from the depth buffer (reversed Z, as mujoco.Renderer reads it)."""
+        buffer = np.empty((self.height, self.width), dtype=np.float32)
+        self._id_pass(self._rect, con, None, buffer)
+        extent = self.model.stat.extent
+        near = np.float32(self.model.vis.map.znear * extent)
+        far = np.float32(self.model.vis.map.zfar * extent)
+        c_coef = np.float32(-0.5) * (-(far + near) / (far - near)) - np.float32(0.5)
+        d_coef = np.float32(-0.5) * (-(np.float32(2) * far * near) / (far - near))
+        return (d_coef / (buffer[::-1].astype(np.float64) + c_coef)).astype(np.float32)
 
     def pixel_fractions(self, labels: np.ndarray) -> dict[int, float]:
         counts = np.bincount(labels.ravel() + 1, minlength=len(self.labels) + 1)[1:]
