@@ -256,10 +256,11 @@ ROOM_FURNITURE: dict[str, tuple[tuple[str, float, int], ...]] = {
     "living_room": (("sofa", 1.0, 1), ("tv_monitor", 0.9, 1), ("table", 0.8, 1), ("chair", 0.8, 2),
                     ("plant", 0.8, 2), ("lamp", 0.6, 1), ("bookshelf", 0.5, 1)),
     "kitchen": (("refrigerator", 1.0, 1), ("microwave", 0.9, 1), ("sink", 0.8, 1), ("table", 0.7, 1),
-                ("chair", 0.7, 2), ("trash_bin", 0.8, 1), ("plant", 0.3, 1)),
+                ("chair", 0.7, 2), ("trash_bin", 0.8, 1), ("washing_machine", 0.3, 1), ("plant", 0.3, 1)),
     "bedroom": (("bed", 1.0, 1), ("chair", 0.5, 1), ("lamp", 0.6, 1), ("plant", 0.5, 1),
                 ("tv_monitor", 0.4, 1), ("bookshelf", 0.4, 1)),
-    "bathroom": (("toilet", 1.0, 1), ("sink", 0.9, 1), ("washing_machine", 0.6, 1), ("trash_bin", 0.6, 1)),
+    # most homes have a washing machine, in the bathroom or else the kitchen
+    "bathroom": (("toilet", 1.0, 1), ("washing_machine", 0.9, 1), ("sink", 0.9, 1), ("trash_bin", 0.6, 1)),
     "office": (("table", 1.0, 1), ("chair", 1.0, 2), ("tv_monitor", 0.7, 1), ("bookshelf", 0.8, 1),
                ("plant", 0.6, 1), ("lamp", 0.5, 1), ("trash_bin", 0.5, 1)),
     "corridor": (("plant", 0.7, 1), ("trash_bin", 0.3, 1), ("lamp", 0.3, 1)),

@@ -25,6 +25,7 @@ from sim.records import Pose
 
 UNLIKELY_PRIOR = 0.05  # the chance given to a category in a room type whose furniture list lacks it
 DISTANCE_SCALE = 6.0  # metres of walking that halve a room's appeal
+CHECK_NEAREST_CHANCE = 0.35  # per leg: search the nearest unsearched room rather than the likeliest
 ROOM_MARGIN = 0.4  # a room's look-around point keeps this far from its walls
 
 
@@ -110,11 +111,14 @@ class Explorer:
             self.facts = SearchFacts(tuple(self.searched), ruled_out, "", "exhausted")
             return []
         options.sort()
-        room_id, point = options[0][2], options[0][3]
-        nearest = min(options, key=lambda o: (o[1], o[2]))[2]
+        nearest = min(options, key=lambda o: (o[1], o[2]))
+        # a person searching does not always trust the priors: sometimes the nearest room is simply checked first,
+        # which is how searches double back through rooms already seen
+        chosen = nearest if self.rng.random() < CHECK_NEAREST_CHANCE else options[0]
+        room_id, point = chosen[2], chosen[3]
         self.searched.append(room_id)
         self.facts = SearchFacts(tuple(self.searched[:-1]), ruled_out, room_id,
-                                 "nearest" if room_id == nearest else "prior")
+                                 "nearest" if room_id == nearest[2] else "prior")
         # down the field of the room's point from here: the path from here to the point
         raw = self.grid.path(self.grid.field(np.array([self.grid.cell(*point)]), expert=True), pose.x, pose.y)
         poses = drive_poses(self.grid, pose, raw, self.spacing, self.turn_step)
