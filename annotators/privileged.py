@@ -75,7 +75,7 @@ def _describe(instance: VisibleInstance, here: str) -> str:
     """"a red chair on the left", or "... in the bedroom" when it stands in another room than the robot."""
     where = f" in the {_room_name(instance.room_id)}" if instance.room_id and instance.room_id != here else ""
     if instance.category == "person":
-        who = f"a person in {instance.color}" if instance.color else "a person"
+        who = f"a person in {instance.outfit or instance.color}" if instance.outfit or instance.color else "a person"
         return f"{who} {bearing_words(instance)}{where}"
     colour = f"{instance.color} " if instance.color else ""
     return f"{_article(colour + category_phrase(instance.category))} {bearing_words(instance)}{where}"

@@ -48,7 +48,7 @@ CATEGORY_COLORS = {
     "sofa": ("gray", "blue", "red", "brown", "green", "beige", "black"),
     "toilet": ("white", "white", "beige"),
     "tv_monitor": ("black", "gray", "white"),
-    "plant": ("brown", "white", "orange", "gray", "blue"),  # the pot's colour
+    "plant": ("green", "green", "yellow", "red", "purple"),  # the foliage's colour
     "table": ("brown", "white", "black", "beige"),
     "refrigerator": ("white", "gray", "black", "red"),
     "sink": ("white", "gray", "beige"),
@@ -91,7 +91,7 @@ WOOD = (0.55, 0.38, 0.22)
 DARK = (0.08, 0.08, 0.09)
 METAL = (0.70, 0.70, 0.72)
 PORCELAIN = (0.95, 0.95, 0.96)
-LEAF = (0.15, 0.50, 0.18)
+TERRACOTTA = (0.62, 0.32, 0.18)
 
 
 def _legs(hx: float, hy: float, height: float, radius: float, rgb) -> list[Part]:
@@ -120,14 +120,26 @@ def _bed(hx, hy, c):
 
 
 def _sofa(hx, hy, c):
-    return [
-        Part("box", (hx, hy, 0.2), (0, 0, 0.2), _shade(c, 0.8)),
-        Part("box", (hx * 0.75, hy * 0.42, 0.07), (hx * 0.2, hy * 0.45, 0.46), c),
-        Part("box", (hx * 0.75, hy * 0.42, 0.07), (hx * 0.2, -hy * 0.45, 0.46), c),
-        Part("box", (0.12, hy, 0.38), (-hx + 0.12, 0, 0.45), c),  # back
-        Part("box", (hx, 0.1, 0.3), (0, hy - 0.1, 0.35), _shade(c, 0.9)),  # arms
-        Part("box", (hx, 0.1, 0.3), (0, -hy + 0.1, 0.35), _shade(c, 0.9)),
+    """Short legs, a frame, seat and back cushions with seams, a backrest and rounded arms: not a box or a bed."""
+    arm = 0.11  # arm half-width
+    inner = hy - 2 * arm  # half-width between the arms
+    n = 3 if inner > 0.75 else 2
+    w = inner / n
+    parts = [Part("cylinder", (0.025, 0.04), (sx * (hx - 0.06), sy * (hy - 0.06), 0.04), DARK)
+             for sx in (-1, 1) for sy in (-1, 1)]
+    parts += [
+        Part("box", (hx, hy, 0.1), (0, 0, 0.18), _shade(c, 0.75)),  # frame
+        Part("box", (0.1, hy, 0.27), (-hx + 0.1, 0, 0.55), _shade(c, 0.85)),  # backrest
     ]
+    for k in range(n):
+        y = -inner + w * (2 * k + 1)
+        parts.append(Part("box", (hx - 0.11, w - 0.015, 0.08), (0.1, y, 0.37), c))  # seat cushion
+        parts.append(Part("box", (0.06, w - 0.02, 0.17), (-hx + 0.26, y, 0.62), _shade(c, 1.1), (0, -0.2, 0)))
+    for side in (-1, 1):
+        y = side * (hy - arm)
+        parts.append(Part("box", (hx, arm, 0.17), (0, y, 0.45), _shade(c, 0.9)))  # arm
+        parts.append(Part("cylinder", (arm, hx), (0, y, 0.62), _shade(c, 0.9), (0, 1.5708, 0)))  # its round top
+    return parts
 
 
 def _toilet(hx, hy, c):
@@ -144,22 +156,28 @@ def _toilet(hx, hy, c):
 
 
 def _tv_monitor(hx, hy, c):
+    """A low console with a thin panel on a pedestal above it: a screen, not a cabinet."""
+    top = 0.42 + 0.1 + hy * 0.55  # the panel's centre height
     return [
-        Part("box", (hx, hy, 0.22), (0, 0, 0.22), WOOD),  # stand
-        Part("box", (0.04, hy * 0.95, hy * 0.55), (0, 0, 0.5 + hy * 0.55), c),  # bezel
-        Part("box", (0.005, hy * 0.88, hy * 0.49), (0.042, 0, 0.5 + hy * 0.55), (0.12, 0.22, 0.35)),  # screen
-        Part("box", (0.05, 0.1, 0.03), (0, 0, 0.47), c),
+        Part("box", (hx, hy, 0.2), (0, 0, 0.2), WOOD),  # console
+        Part("box", (0.004, hy * 0.9, 0.06), (hx + 0.002, 0, 0.2), DARK),  # its open shelf
+        Part("box", (0.09, 0.16, 0.01), (0, 0, 0.41), c),  # foot
+        Part("box", (0.02, 0.035, 0.06), (0, 0, 0.48), c),  # neck
+        Part("box", (0.015, hy * 0.95, hy * 0.55), (0, 0, top), c),  # thin panel (bezel)
+        Part("box", (0.002, hy * 0.9, hy * 0.5), (0.016, 0, top), (0.10, 0.16, 0.26)),  # screen
     ]
 
 
 def _plant(hx, hy, c):
+    """`c` is the foliage's colour (what "a green plant" names); the pot is terracotta."""
     r = min(hx, hy)
     return [
-        Part("cylinder", (r * 0.7, 0.18), (0, 0, 0.18), c),
+        Part("cylinder", (r * 0.7, 0.18), (0, 0, 0.18), TERRACOTTA),
         Part("cylinder", (r * 0.6, 0.01), (0, 0, 0.36), (0.25, 0.16, 0.08)),
         Part("cylinder", (0.015, 0.2), (0, 0, 0.55), (0.3, 0.22, 0.1)),
-        Part("ellipsoid", (r * 0.95, r * 0.95, 0.3), (0, 0, 0.85), LEAF),
-        Part("ellipsoid", (r * 0.7, r * 0.6, 0.22), (r * 0.3, r * 0.25, 1.05), _shade(LEAF, 1.25)),
+        Part("ellipsoid", (r * 0.95, r * 0.95, 0.3), (0, 0, 0.85), c),
+        Part("ellipsoid", (r * 0.7, r * 0.6, 0.22), (r * 0.3, r * 0.25, 1.05), _shade(c, 1.25)),
+        Part("ellipsoid", (r * 0.6, r * 0.7, 0.2), (-r * 0.3, -r * 0.2, 1.0), _shade(c, 0.8)),
     ]
 
 
@@ -169,11 +187,15 @@ def _table(hx, hy, c):
 
 
 def _refrigerator(hx, hy, c):
+    """Two doors (freezer above, fridge below) with a gap between them and long handles."""
     return [
-        Part("box", (hx, hy, 0.9), (0, 0, 0.9), c),
-        Part("box", (0.005, hy * 0.98, 0.006), (hx + 0.002, 0, 1.2), _shade(c, 0.6)),  # door gap
-        Part("box", (0.02, 0.015, 0.18), (hx + 0.02, hy * 0.7, 1.45), METAL),
-        Part("box", (0.02, 0.015, 0.25), (hx + 0.02, hy * 0.7, 0.85), METAL),
+        Part("box", (hx - 0.02, hy, 0.9), (-0.02, 0, 0.9), _shade(c, 0.85)),  # cabinet
+        Part("box", (0.01, hy * 0.9, 0.04), (hx - 0.03, 0, 0.04), DARK),  # toe kick
+        Part("box", (0.02, hy - 0.005, 0.53), (hx - 0.02, 0, 0.62), c),  # fridge door
+        Part("box", (0.02, hy - 0.005, 0.3), (hx - 0.02, 0, 1.48), c),  # freezer door
+        Part("box", (0.015, hy, 0.012), (hx - 0.025, 0, 1.165), DARK),  # gap between the doors
+        Part("box", (0.012, 0.014, 0.3), (hx + 0.012, hy * 0.75, 0.85), METAL),  # handles
+        Part("box", (0.012, 0.014, 0.12), (hx + 0.012, hy * 0.75, 1.32), METAL),
     ]
 
 
@@ -216,21 +238,33 @@ def _lamp(hx, hy, c):
 
 
 def _washing_machine(hx, hy, c):
+    """A cube with a large round glass door in a metal ring, a control panel, a drawer and a knob."""
+    ry = (0, 1.5708, 0)  # cylinders facing forwards
     return [
         Part("box", (hx, hy, 0.43), (0, 0, 0.43), c),
-        Part("cylinder", (hy * 0.62, 0.01), (hx + 0.005, 0, 0.42), DARK, (0, 1.5708, 0)),  # door
-        Part("cylinder", (hy * 0.45, 0.012), (hx + 0.008, 0, 0.42), (0.35, 0.45, 0.55), (0, 1.5708, 0)),
-        Part("box", (0.005, hy * 0.9, 0.05), (hx + 0.003, 0, 0.78), _shade(c, 0.7)),  # control panel
+        Part("box", (hx, hy, 0.01), (0, 0, 0.87), _shade(c, 0.92)),  # top
+        Part("cylinder", (hy * 0.66, 0.01), (hx + 0.005, 0, 0.4), METAL, ry),  # door ring
+        Part("cylinder", (hy * 0.5, 0.012), (hx + 0.01, 0, 0.4), (0.16, 0.22, 0.3), ry),  # glass
+        Part("cylinder", (hy * 0.26, 0.013), (hx + 0.012, 0, 0.37), (0.3, 0.38, 0.46), ry),  # drum behind it
+        Part("box", (0.006, hy * 0.95, 0.06), (hx + 0.003, 0, 0.78), _shade(c, 0.8)),  # control panel
+        Part("box", (0.008, hy * 0.3, 0.035), (hx + 0.007, -hy * 0.55, 0.78), _shade(c, 1.05)),  # drawer
+        Part("cylinder", (0.035, 0.01), (hx + 0.01, hy * 0.55, 0.78), METAL, ry),  # knob
     ]
 
 
 def _microwave(hx, hy, c):
+    """A box on a counter with a framed glass door window, a handle and a keypad with a display."""
+    fx = hx * 0.7  # the oven's front
     return [
         Part("box", (hx, hy, 0.45), (0, 0, 0.45), WOOD),  # counter cabinet
+        Part("box", (0.003, 0.006, 0.4), (hx + 0.001, 0, 0.45), DARK),  # its door seam
         Part("box", (hx, hy, 0.02), (0, 0, 0.92), (0.3, 0.3, 0.3)),  # worktop
-        Part("box", (hx * 0.7, hy * 0.62, 0.16), (0, 0, 1.1), c),
-        Part("box", (0.005, hy * 0.38, 0.11), (hx * 0.7 + 0.004, -hy * 0.15, 1.1), DARK),  # window
-        Part("box", (0.005, hy * 0.1, 0.11), (hx * 0.7 + 0.004, hy * 0.42, 1.1), METAL),  # keypad
+        Part("box", (fx, hy * 0.65, 0.16), (0, 0, 1.1), c),
+        Part("box", (0.006, hy * 0.46, 0.13), (fx + 0.006, -hy * 0.15, 1.1), _shade(c, 0.75)),  # door
+        Part("box", (0.004, hy * 0.34, 0.085), (fx + 0.014, -hy * 0.17, 1.1), (0.2, 0.17, 0.1)),  # window
+        Part("box", (0.01, 0.012, 0.1), (fx + 0.018, hy * 0.22, 1.1), METAL),  # handle
+        Part("box", (0.004, hy * 0.12, 0.13), (fx + 0.004, hy * 0.47, 1.1), DARK),  # keypad
+        Part("box", (0.003, hy * 0.08, 0.02), (fx + 0.008, hy * 0.47, 1.19), (0.3, 0.8, 0.5)),  # display
     ]
 
 

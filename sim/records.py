@@ -45,6 +45,7 @@ class VisibleInstance:
     bearing_deg: float  # positive = to the robot's left
     distance: float  # metres, camera to the instance centre
     pixel_fraction: float  # share of the image the instance covers
+    outfit: str = ""  # people: the colours that tell them apart, e.g. "a red top and blue trousers"
 
 
 @dataclass(frozen=True)

@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import math
 import zlib
 from collections.abc import Iterator
@@ -265,13 +266,15 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
     frames, visited, taken = [], [], []
     search = SearchFacts()
     goal_seen_at, fallback = None, False
+    outfits = {f"person_{p.slot}": f"a {p.shirt} top and {p.pants} trousers" for p in spec.people}
     n_objects = len(scene.layout.instances)
     k = 0
     while k < min(len(poses), limit):
         pose = poses[k]
         place_people(world, spec, k)
         rgb, depth, seg = world.render(pose, depth=cfg.depth)
-        visible = world.visible(pose, seg, cfg.visible_fraction)
+        visible = tuple(dataclasses.replace(v, outfit=outfits[v.instance_id]) if v.instance_id in outfits else v
+                        for v in world.visible(pose, seg, cfg.visible_fraction))
         room = scene.layout.room_at(pose.x, pose.y)
         room_id = room.room_id if room else "outside"
         previous = frames[-1][2].room_id if frames else room_id

@@ -80,6 +80,13 @@ TRACK_TEMPLATES = (
     "Follow the person in the {colour} {garment}.", "Keep following the {colour}-{garment} person.",
     "Track the person wearing a {colour} {garment}.", "Stay behind the one in the {colour} {garment}.",
 )
+# dt: the look-alikes wear the same top, so the instruction names what tells the target apart, its trousers
+DT_TEMPLATES = (
+    "Follow the person in the {colour} {garment} and {pants} trousers.",
+    "Keep following the one in the {colour} {garment} with {pants} trousers, not the look-alikes.",
+    "Track the person wearing a {colour} {garment} and {pants} trousers.",
+    "Stay behind the person in {pants} trousers and a {colour} {garment}.",
+)
 AMBIGUOUS_TEMPLATES = (
     "Follow the person in front of you.", "Follow that person.", "Keep up with the person ahead.",
     "Track the person you see first.",
@@ -280,10 +287,14 @@ def _track_spec(task_split, episode_id, rng, grid, reachable, dt, max_steps) -> 
             other_pants = str(_pick(rng, pants_choices))
         people.append(PersonSpec(slot, other_shirt, other_pants, SKIN_TONES[int(rng.integers(4))],
                                  str(_pick(rng, GARMENTS)), _loop_walk(rng, grid, reachable, steps, dt), role))
+    description = f"the person in the {shirt} {garment}"
     if task_split == "at":
         instruction = _pick(rng, AMBIGUOUS_TEMPLATES)
+    elif task_split == "dt":
+        instruction = _pick(rng, DT_TEMPLATES).format(colour=shirt, garment=garment, pants=target.pants)
+        description += f" and {target.pants} trousers"
     else:
         instruction = _pick(rng, TRACK_TEMPLATES).format(colour=shirt, garment=garment)
-    goal = GoalSpec("person", "person", ("person_0",), f"the person in the {shirt} {garment}")
+    goal = GoalSpec("person", "person", ("person_0",), description)
     return EpisodeSpec(episode_id, "track", task_split, instruction, goal, start, people,
                        follow_route=fine, follow_offset=float(s[k]))

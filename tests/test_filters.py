@@ -138,7 +138,10 @@ def test_privileged_annotations_pass_and_memory_accumulates() -> None:
     assert all(s.target_text == "<think_off>" for s in samples if not s.think)
     first, second = thinking[0], thinking[1]
     assert first.memory == "" and f"[step {first.step.index}] {first.summary}" in second.memory
-    assert all(f"[step {first.step.index}]" in s.memory for s in samples[first.step.index + 1 :])
+    # the first summary stays in memory until four later ones (memory_entries=4) have pushed it out
+    until = thinking[4].step.index + 1 if len(thinking) > 4 else len(samples)
+    assert all(f"[step {first.step.index}]" in s.memory for s in samples[first.step.index + 1 : until])
+    assert len(thinking) <= 4 or all(f"[step {first.step.index}]" not in s.memory for s in samples[until:])
     for block in labeling.blocks():
         counters = block.counters
         assert counters.total == counters.forwarded + counters.dropped

@@ -373,3 +373,36 @@ def test_stop_is_only_the_last_manoeuvre_and_standing_still_is_waiting(rolled) -
                 waits += 1
                 assert np.abs(s.trajectory[:2, :2]).max() < 0.05, (ep.episode_id, s.index)
     assert waits > 0  # the tracking target pauses at the end of its route: the expert waits for it
+
+
+def test_dt_instructions_and_facts_name_what_tells_the_target_apart(rolled) -> None:
+    """The look-alikes share the target's top, so the instruction names its trousers and the facts carry both."""
+    _, episodes = rolled
+    (ep,) = [e for e in episodes["track"] if e.task_split == "dt"]
+    target, *others = ep.info["people"]
+    assert others and all(o["shirt"] == target["shirt"] and o["pants"] != target["pants"] for o in others)
+    assert f"{target['pants']} trousers" in ep.instruction and target["shirt"] in ep.instruction
+    assert f"{target['pants']} trousers" in ep.goal.description
+    people = [v for s in ep.steps for v in s.facts.visible if v.category == "person"]
+    assert people
+    by_slot = {f"person_{p['slot']}": p for p in ep.info["people"]}
+    for v in people:
+        p = by_slot[v.instance_id]
+        assert v.outfit == f"a {p['shirt']} top and {p['pants']} trousers"
+
+
+def test_nothing_below_the_visibility_threshold_is_named_or_counts_as_the_goal(rolled) -> None:
+    scene, episodes = rolled
+    for ep in _all(episodes):
+        for s in ep.steps:
+            assert all(v.pixel_fraction >= CFG.visible_fraction for v in s.facts.visible), (ep.episode_id, s.index)
+            if ep.task in GOAL_TASKS:
+                named = {v.instance_id for v in s.facts.visible}
+                assert s.facts.goal_visible == bool(named & set(ep.goal.instance_ids)), (ep.episode_id, s.index)
+    # the threshold is what decides: a frame's smaller objects are left out
+    pose = episodes["objectnav"][0].steps[0].pose
+    _park_everyone(scene.world)
+    _, _, seg = scene.world.render(pose)
+    fractions = scene.world.pixel_fractions(seg)
+    named = scene.world.visible(pose, seg, CFG.visible_fraction)
+    assert len(named) == sum(f >= CFG.visible_fraction for f in fractions.values())

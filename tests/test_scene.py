@@ -9,6 +9,7 @@ from __future__ import annotations
 import math
 from collections import Counter
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -286,6 +287,56 @@ def test_seeds_cover_every_category_in_varied_colours_and_sizes(scenes) -> None:
     assert {"small", "", "large"} <= set(sizes), sizes
     per_scene = [len(b.layout.instances) for b in scenes.values()]
     assert min(per_scene) >= 5, per_scene
+
+
+def _top(part) -> float:
+    """Height of a part's top (untilted boxes and ellipsoids, upright or lying cylinders)."""
+    lying = part.kind == "cylinder" and part.euler != (0.0, 0.0, 0.0)
+    return part.pos[2] + (part.size[0] if lying or part.kind == "sphere" else part.size[-1])
+
+
+def test_furniture_shapes_carry_the_features_that_tell_them_apart() -> None:
+    """Sofa backrest above its seat and arms at both sides; two fridge doors with handles; a microwave window; a
+    thin TV panel raised above its console; a round washing-machine door facing forwards; plants coloured by their
+    foliage."""
+    red = COLORS["red"]
+    sofa = BUILDERS["sofa"](*FOOTPRINTS["sofa"], red)
+    hx, hy = FOOTPRINTS["sofa"]
+    back = max(_top(p) for p in sofa if p.pos[0] < -hx + 0.3)
+    seat = max(_top(p) for p in sofa if abs(p.pos[1]) < hy - 0.25 and p.pos[0] > 0)
+    assert back > seat + 0.25
+    assert {np.sign(p.pos[1]) for p in sofa if abs(p.pos[1]) > hy - 0.15 and _top(p) > seat} == {-1.0, 1.0}
+    fridge = BUILDERS["refrigerator"](*FOOTPRINTS["refrigerator"], red)
+    assert sum(p.rgb == red and p.pos[0] > 0 for p in fridge) == 2  # two doors
+    assert sum(p.rgb == (0.70, 0.70, 0.72) for p in fridge) >= 2  # handles
+    hx, hy = FOOTPRINTS["tv_monitor"]
+    tv = BUILDERS["tv_monitor"](hx, hy, red)
+    panel = max((p for p in tv if p.rgb == red), key=lambda p: p.size[1] * p.size[2])
+    console = max(tv, key=lambda p: p.size[0] * p.size[1] * p.size[2])
+    assert panel.size[0] < 0.025 and panel.pos[2] - panel.size[2] > _top(console) + 0.05
+    hx, hy = FOOTPRINTS["washing_machine"]
+    door = [p for p in BUILDERS["washing_machine"](hx, hy, red) if p.kind == "cylinder" and p.size[0] > hy * 0.4]
+    assert door and all(p.euler == (0, 1.5708, 0) and p.pos[0] > hx for p in door)
+    hx, hy = FOOTPRINTS["microwave"]
+    window = [p for p in BUILDERS["microwave"](hx, hy, red) if p.pos[2] > 0.95 and p.size[1] > hy * 0.3
+              and p.size[0] < 0.01]
+    assert len(window) >= 2  # door and its window
+    plant = BUILDERS["plant"](*FOOTPRINTS["plant"], COLORS["green"])
+    leaves = max((p for p in plant if p.kind == "ellipsoid"), key=lambda p: p.size[0] * p.size[1] * p.size[2])
+    assert leaves.rgb == COLORS["green"] and set(CATEGORY_COLORS["plant"]) <= {"green", "yellow", "red", "purple"}
+
+
+def test_the_mini_recipes_apartments_hold_all_fourteen_categories() -> None:
+    """The demo build names every category; washing machines stand in most apartments."""
+    from navdata.plan import plan_units
+    from navdata.recipe import load_recipe
+
+    recipe = load_recipe(Path(__file__).resolve().parents[1] / "manifests" / "mini.yaml")
+    layouts = [generate_layout(seed, recipe.scenes.to_scene_config())
+               for seed in sorted({u.scene_seed for u in plan_units(recipe)})]
+    assert {i.category for lay in layouts for i in lay.instances} == set(CATEGORIES)
+    washers = [any(i.category == "washing_machine" for i in lay.instances) for lay in layouts]
+    assert sum(washers) >= 0.7 * len(layouts)
 
 
 # --- goals -----------------------------------------------------------------------------------------------------
