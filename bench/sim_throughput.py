@@ -1,14 +1,17 @@
-"""Simulator throughput: raw render rates against the expert-rollout rate, measured in one run, one process.
+"""Simulator throughput: raw RGB rendering against cheap visibility and the expert rollout, in one run, one process.
 
-1. Raw render fps, RGB only and RGB + segmentation, at --resolution on one built apartment, the camera moving along
-   expert poses (the poses the rollouts visit, so the frames have the same content as a dataset's).
-2. Expert-rollout steps/s: `sim.rollout.rollout_episodes` for --episodes episodes of every task, timed end to end
-   (scene build, episode specs, planning, rendering RGB + segmentation, facts: nothing is excluded).
+1. Raw render rates at --resolution on one built apartment, the camera moving along expert poses (the poses the
+   rollouts visit, so the frames have the same content as a dataset's): RGB only; RGB + the cheap visibility pass
+   the rollouts use (`sim.visibility`, default `segmentation` at 96 px); RGB + full-resolution segmentation.
+2. Expert-rollout steps/s: `sim.rollout.rollout_episodes` for --episodes episodes of every task (16: a unit of the
+   full recipe), timed end to end (scene build, episode specs, planning, rendering, visibility, facts).
 
-Prints a table, then as its last line a JSON object: rgb_fps, rgb_seg_fps, rollout_steps_per_s and
-rollout_vs_rgb_seg (target >= 0.6: everything a rollout does beyond rendering costs under 40 %), plus machine info.
+Rates are also given per CPU-second of this process, which other load on a shared machine barely moves. Prints a
+table, then as its last line a JSON object with the rates and rollout / raw RGB (target >= 0.65: everything a
+rollout does beyond its RGB frame costs under about half a frame), plus machine info.
 
-    python bench/sim_throughput.py [--frames 400] [--episodes 6] [--resolution 224] [--seed 0]
+    python bench/sim_throughput.py [--frames 400] [--episodes 16] [--resolution 224] [--seed 0]
+                                   [--explore-share 0] [--visibility segmentation:96]
 """
 
 from __future__ import annotations
@@ -27,8 +30,12 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 import sim  # noqa: E402, F401  (first: picks the headless GL backend before MuJoCo loads)
 from sim.records import TASKS, Pose  # noqa: E402
 from sim.rollout import RolloutConfig, Scene, make_specs, plan_goal_poses, rollout_episodes  # noqa: E402
+from sim.visibility import VisibilityConfig  # noqa: E402
+from sim.world import World  # noqa: E402
 
-TARGET_RATIO = 0.6
+FULL_SEGMENTATION = VisibilityConfig("segmentation", None)
+
+TARGET_RATIO = 0.65
 
 
 def _positive(text: str) -> int:
@@ -42,16 +49,24 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--frames", type=_positive, default=400, help="frames per raw render measurement (default 400)")
-    p.add_argument("--episodes", type=_positive, default=6,
-                   help="expert episodes per task, one rollout_episodes call each (default 6: a build work unit)")
+    p.add_argument("--episodes", type=_positive, default=16,
+                   help="expert episodes per task, one rollout_episodes call each (default 16: a full-recipe unit)")
     p.add_argument("--resolution", type=int, default=224, help="square frame size in pixels (default 224)")
     p.add_argument("--seed", type=int, default=0, help="apartment seed; episodes use it too (default 0)")
     p.add_argument("--camera", default="habitat", help="camera preset (default habitat)")
+    p.add_argument("--explore-share", type=float, default=0.0, help="goal episodes the exploring expert drives")
+    p.add_argument("--visibility", default=None, metavar="METHOD[:RESOLUTION]",
+                   help="visibility setting of the rollouts (default: the simulator's, segmentation:96)")
     args = p.parse_args(argv)
     if args.seed < 0:
         p.error(f"--seed must be >= 0, got {args.seed}")
     try:
-        args.rollout = RolloutConfig(camera=args.camera, width=args.resolution, height=args.resolution)
+        visibility = VisibilityConfig()
+        if args.visibility:
+            method, _, resolution = args.visibility.partition(":")
+            visibility = VisibilityConfig(method, int(resolution) if resolution else None)
+        args.rollout = RolloutConfig(camera=args.camera, width=args.resolution, height=args.resolution,
+                                     explore_share=args.explore_share, visibility=visibility)
     except ValueError as exc:
         p.error(str(exc))
     return args
@@ -68,9 +83,10 @@ def camera_poses(scene: Scene, cfg: RolloutConfig, seed: int, want: int) -> list
     return poses
 
 
-def render_fps(scene: Scene, poses: list[Pose], frames: int, segmentation: bool) -> tuple[float, float, float]:
+def render_fps(scene: Scene, poses: list[Pose], frames: int, segmentation: bool,
+               world: World | None = None) -> tuple[float, float, float]:
     """(frames/s, wall seconds, CPU seconds) of `frames` renders cycling through `poses`, after a warm-up."""
-    world = scene.world
+    world = world or scene.world
     for pose in poses[:10]:  # the GL context and first uploads are made here, outside the timing
         world.render(pose, segmentation=segmentation)
     start, cpu = time.perf_counter(), time.process_time()
@@ -118,46 +134,53 @@ def machine_info() -> dict:
 def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     cfg = args.rollout
+    vis = cfg.visibility
     scene = Scene.build(args.seed, rollout=cfg)
+    full = World(scene.layout, cfg.camera, cfg.width, cfg.height, FULL_SEGMENTATION)
     try:
         poses = camera_poses(scene, cfg, args.seed, want=200)
-        rgb_fps, rgb_s, rgb_cpu = render_fps(scene, poses, args.frames, segmentation=False)
-        seg_fps, seg_s, seg_cpu = render_fps(scene, poses, args.frames, segmentation=True)
+        renders = {"rgb_fps": render_fps(scene, poses, args.frames, segmentation=False),
+                   "rgb_visibility_fps": render_fps(scene, poses, args.frames, segmentation=True),
+                   "rgb_full_segmentation_fps": render_fps(scene, poses, args.frames, True, full)}
     finally:
+        full.close()
         scene.close()
     roll_sps, steps, episodes, roll_s, roll_cpu, per_task = rollout_rate(args.seed, args.episodes, cfg)
-    ratio = roll_sps / seg_fps
+    wall = {name: fps for name, (fps, _, _) in renders.items()} | {"rollout_steps_per_s": roll_sps}
     # rates per CPU second: what one core does, less sensitive than wall time to other load on a shared machine
-    cpu_rates = {"rgb_fps": args.frames / rgb_cpu, "rgb_seg_fps": args.frames / seg_cpu,
-                 "rollout_steps_per_s": steps / roll_cpu}
-    cpu_rates["rollout_vs_rgb_seg"] = cpu_rates["rollout_steps_per_s"] / cpu_rates["rgb_seg_fps"]
+    cpu = {name: args.frames / cpu_s for name, (_, _, cpu_s) in renders.items()}
+    cpu["rollout_steps_per_s"] = steps / roll_cpu
+    ratios = {f"{name.removesuffix('_fps')}_vs_rgb": round(cpu[name] / cpu["rgb_fps"], 3)
+              for name in ("rgb_visibility_fps", "rgb_full_segmentation_fps")}
+    ratios["rollout_vs_rgb"] = round(cpu["rollout_steps_per_s"] / cpu["rgb_fps"], 3)
+    ratios["rollout_vs_rgb_wall"] = round(roll_sps / wall["rgb_fps"], 3)
     res = f"{cfg.width}x{cfg.height}"
-    rows = [
-        ("raw render, RGB", f"{args.frames} frames", rgb_s, rgb_fps, cpu_rates["rgb_fps"], "frames/s"),
-        ("raw render, RGB + segmentation", f"{args.frames} frames", seg_s, seg_fps, cpu_rates["rgb_seg_fps"],
-         "frames/s"),
-        (f"expert rollout, {episodes} episodes", f"{steps} steps", roll_s, roll_sps,
-         cpu_rates["rollout_steps_per_s"], "steps/s"),
-    ]
+    names = {"rgb_fps": "raw render, RGB",
+             "rgb_visibility_fps": f"RGB + visibility ({vis.method} {vis.resolution or 'full'})",
+             "rgb_full_segmentation_fps": "RGB + full-res segmentation"}
+    rows = [(names[k], f"{args.frames} frames", renders[k][1], wall[k], cpu[k], "frames/s") for k in renders]
+    rows.append((f"expert rollout, {episodes} episodes", f"{steps} steps", roll_s, roll_sps,
+                 cpu["rollout_steps_per_s"], "steps/s"))
     print(f"sim throughput: apartment {args.seed} ({len(scene.layout.rooms)} rooms, "
           f"{len(scene.layout.instances)} objects), camera {cfg.camera}, {res}, "
           f"{len(poses)} expert camera poses")
-    print(f"{'measurement':<36}{'work':>14}{'seconds':>10}{'rate':>10}{'per CPU s':>11}  unit")
+    print(f"{'measurement':<38}{'work':>14}{'seconds':>10}{'rate':>10}{'per CPU s':>11}  unit")
     for name, work, secs, rate, cpu_rate, unit in rows:
-        print(f"{name:<36}{work:>14}{secs:>10.2f}{rate:>10.1f}{cpu_rate:>11.1f}  {unit}")
+        print(f"{name:<38}{work:>14}{secs:>10.2f}{rate:>10.1f}{cpu_rate:>11.1f}  {unit}")
     for task, t in per_task.items():
         rate = t["steps"] / t["seconds"] if t["seconds"] else math.nan
-        print(f"  {task:<34}{t['steps']:>8} steps{t['seconds']:>10.2f}{rate:>10.1f}  steps/s")
-    verdict = "meets" if ratio >= TARGET_RATIO else "MISSES"
-    print(f"rollout / raw RGB+seg = {ratio:.2f} ({verdict} the {TARGET_RATIO} target; "
-          f"{cpu_rates['rollout_vs_rgb_seg']:.2f} per CPU second)")
+        print(f"  {task:<36}{t['steps']:>8} steps{t['seconds']:>10.2f}{rate:>10.1f}  steps/s")
+    verdict = "meets" if ratios["rollout_vs_rgb"] >= TARGET_RATIO else "MISSES"
+    print(f"rollout / raw RGB = {ratios['rollout_vs_rgb']:.2f} per CPU second ({verdict} the {TARGET_RATIO} "
+          f"target; {ratios['rollout_vs_rgb_wall']:.2f} wall); RGB + visibility / RGB = "
+          f"{ratios['rgb_visibility_vs_rgb']:.2f}; RGB + full segmentation / RGB = "
+          f"{ratios['rgb_full_segmentation_vs_rgb']:.2f}")
     result = {
         "resolution": res, "camera": cfg.camera, "seed": args.seed, "frames": args.frames,
-        "rgb_fps": round(rgb_fps, 1), "rgb_seg_fps": round(seg_fps, 1),
-        "rollout_steps_per_s": round(roll_sps, 1), "rollout_vs_rgb_seg": round(ratio, 3),
-        "target_ratio": TARGET_RATIO, "rollout_steps": steps, "rollout_episodes": episodes,
-        "rollout_seconds": round(roll_s, 3), "rollout_per_task": per_task,
-        "per_cpu_second": {k: round(v, 3 if k == "rollout_vs_rgb_seg" else 1) for k, v in cpu_rates.items()},
+        "visibility": {"method": vis.method, "resolution": vis.resolution},
+        **{k: round(v, 1) for k, v in wall.items()}, **ratios, "target_ratio": TARGET_RATIO,
+        "rollout_steps": steps, "rollout_episodes": episodes, "rollout_seconds": round(roll_s, 3),
+        "rollout_per_task": per_task, "per_cpu_second": {k: round(v, 1) for k, v in cpu.items()},
         "machine": machine_info(),
     }
     print(json.dumps(result))

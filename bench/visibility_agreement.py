@@ -7,7 +7,7 @@ share of frames whose goal-visible flag agrees (target >= 0.99), and each candid
 beside the RGB frame's own.
 
     python bench/visibility_agreement.py [--scenes 3] [--episodes 4] [--resolution 224]
-                                         [--candidates segmentation:32 segmentation:64 rays:32 ...]
+                                         [--explore-share 0.5] [--candidates segmentation:64 rays:32 ...]
 """
 
 from __future__ import annotations
@@ -62,9 +62,11 @@ def main() -> dict:
     p.add_argument("--scenes", type=int, default=3, help="apartments, seeds 0.. (default 3)")
     p.add_argument("--episodes", type=int, default=4, help="expert episodes per task and apartment (default 4)")
     p.add_argument("--resolution", type=int, default=224, help="square frame size (default 224)")
+    p.add_argument("--explore-share", type=float, default=0.5,
+                   help="goal episodes driven by the exploring expert (default 0.5, as the mini recipe)")
     p.add_argument("--candidates", type=candidate, nargs="+", default=[candidate(c) for c in DEFAULT_CANDIDATES])
     args = p.parse_args()
-    cfg = RolloutConfig(width=args.resolution, height=args.resolution)
+    cfg = RolloutConfig(width=args.resolution, height=args.resolution, explore_share=args.explore_share)
     results = measure_agreement(range(args.scenes), args.episodes, args.candidates, cfg, SceneConfig(3, 8))
     rgb = rgb_ms(cfg, 0)
     print(f"{results[0].frames} frames, {args.scenes} apartments x 4 tasks x {args.episodes} episodes, "

@@ -24,6 +24,7 @@ from sim.layout import SceneConfig
 from sim.mjcf import CAMERA_PRESETS as SIM_CAMERAS
 from sim.records import TASK_SPLITS, TASKS
 from sim.tasks import EXPERTS, VISIBLE_FRACTION
+from sim.visibility import VisibilityConfig
 
 THINK_TRIGGERS = (
     "episode_start",
@@ -84,11 +85,23 @@ class TaskSpec:
 
 
 @dataclass(frozen=True)
+class VisibilitySpec:
+    """How each frame's visible instances and their pixel fractions are measured (sim.visibility)."""
+
+    method: str = VisibilityConfig.method  # segmentation | rays
+    resolution: int | None = VisibilityConfig.resolution  # samples along the frame's longer side; null: every pixel
+
+    def config(self) -> VisibilityConfig:
+        return VisibilityConfig(self.method, self.resolution)
+
+
+@dataclass(frozen=True)
 class CameraSpec:
     preset: str = "habitat"
     width: int = 224
     height: int = 224
     visible_fraction: float = VISIBLE_FRACTION  # share of the frame an object needs to be named as visible
+    visibility: VisibilitySpec = field(default_factory=VisibilitySpec)
 
     def __post_init__(self) -> None:  # the size bounds are the simulator's: see _check_rollout
         _check(self.preset in CAMERA_PRESETS, f"preset: must be one of {', '.join(CAMERA_PRESETS)}")
@@ -353,6 +366,10 @@ def _check_rollout(recipe: Recipe) -> None:
         message = str(error)  # RolloutConfig names the field first: `horizon: must be within 1..64, got 100`
         section = _ROLLOUT_SECTIONS.get(message.split(":")[0], "trajectory")
         raise RecipeError(f"{section}.{message}") from None
+    try:
+        camera.visibility.config()
+    except ValueError as error:
+        raise RecipeError(f"camera.visibility.{error}") from None
 
 
 def parse_config(data: Any, cls: type, path: str = "") -> Any:

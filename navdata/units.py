@@ -43,7 +43,8 @@ def rollout_config(recipe: Recipe) -> RolloutConfig:
     return RolloutConfig(
         camera=camera.preset, width=camera.width, height=camera.height, depth=False,
         step_spacing=trajectory.step_spacing, turn_step_deg=trajectory.turn_step_deg, horizon=trajectory.horizon,
-        visible_fraction=camera.visible_fraction, explore_share=recipe.explore_share,
+        visible_fraction=camera.visible_fraction, visibility=camera.visibility.config(),
+        explore_share=recipe.explore_share,
     )
 
 
