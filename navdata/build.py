@@ -206,6 +206,7 @@ def build(
     with open_build_dir(out, digest, overwrite):
         manifest = _finished(out, digest)
         if manifest is not None:
+            remove_written(out, under=f"{WORK_DIR}/units")  # a kill after the manifest, before this cleanup
             return BuildOutcome(manifest, 0, 0, already_complete=True)
         return _build(recipe, out, digest, workers, executor, progress, source, started)
 

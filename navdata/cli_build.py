@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import argparse
 import dataclasses
+import json
 from pathlib import Path
 
 from annotators import AnnotatorUnavailable, ErrorBudgetExceeded
@@ -52,13 +53,24 @@ def run_build(args: argparse.Namespace) -> int:
 
 
 def run_verify(args: argparse.Namespace) -> int:
+    from navdata.mix import MIX_FORMAT, verify_mix
+
+    out = Path(args.dir)
     try:
-        manifest = verify(Path(args.dir))
+        is_mix = json.loads((out / "manifest.json").read_text()).get("format") == MIX_FORMAT
+    except (OSError, ValueError, AttributeError):
+        is_mix = False  # verify names what is wrong with it
+    try:
+        manifest = verify_mix(out, args.deep) if is_mix else verify(out, args.deep)
     except VerifyError as error:
         return _fail(f"verify failed: {error}", VERIFY_FAILED)
+    except (KeyError, TypeError) as error:
+        return _fail(f"verify failed: manifest.json lacks or mistypes {error}", VERIFY_FAILED)
     data = manifest["dataset"]
-    print(f"{args.dir}: ok ({data['steps']} steps, {len(manifest['files']['data'])} shards, "
-          f"content hash {manifest['content_hash'][:16]})")
+    rows = f"{data['rows']} rows" if is_mix else f"{data['steps']} steps"
+    deep = ", every row checked" if args.deep else ""
+    print(f"{args.dir}: ok ({rows}, {len(manifest['files']['data'])} shards, "
+          f"content hash {manifest['content_hash'][:16]}{deep})")
     return 0
 
 
@@ -86,9 +98,12 @@ def register(subparsers: argparse._SubParsersAction) -> None:
 
     verify_parser = subparsers.add_parser(
         "verify",
-        help="recompute a build's manifest and check it",
-        description="Recompute hashes, row counts, per-stage counts, drops and layout invariants of a build; "
-        "exit 1 naming the first mismatch.",
+        help="recompute a build's (or a mix's) manifest and check it",
+        description="Recompute hashes, row counts, per-stage counts, drops and layout invariants of a build or a "
+        "mix; exit 1 naming the first mismatch. --deep also re-reads every row: think rows carry a chain of "
+        "thought, a summary and a target built from them, other rows are exactly <think_off>, trajectories have "
+        "the horizon's shape, memory holds only earlier summaries, nothing follows an episode's stop.",
     )
-    verify_parser.add_argument("dir", help="a build's output directory")
+    verify_parser.add_argument("dir", help="a build's or mix's output directory")
+    verify_parser.add_argument("--deep", action="store_true", help="also check every row's invariants")
     verify_parser.set_defaults(handler=run_verify)

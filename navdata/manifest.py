@@ -9,7 +9,10 @@ from __future__ import annotations
 
 import hashlib
 import json
+import math
+import re
 from collections import Counter
+from collections.abc import Iterator
 from pathlib import Path
 from typing import Any
 
@@ -17,6 +20,7 @@ import pyarrow.parquet as pq
 
 from navdata.fsutil import sha256_file
 from navdata.recipe import RecipeError, canonical_json, parse_recipe, recipe_hash, recipe_to_dict
+from navdata.records import THINK_OFF, THINK_ON
 from navdata.shards import DATA_DIR, EPISODES_DIR, SPLITS
 
 MANIFEST = "manifest.json"
@@ -141,8 +145,86 @@ def _check_stage_flow(stages: dict[str, dict[str, int]], facts: dict[str, Any], 
     _check_equal("stages.think_selection.selected", selected, facts["think_steps"] + sum(facts["drops"].values()))
 
 
-def verify(out: Path) -> dict[str, Any]:
-    """Recompute the manifest of the build in `out`; raise VerifyError naming the first mismatch."""
+def think_target(cot: str, summary: str) -> str:
+    """The target text of a step with a chain of thought, as the build writes it."""
+    return f"{THINK_ON}<think>{cot}</think><summary>{summary}</summary>"
+
+
+def nav_row_problem(row: dict[str, Any], horizon: int | None) -> str | None:
+    """What is wrong with one nav step row on its own, or None: think rows carry a chain of thought and a summary
+    and a target built from them, other rows are exactly `<think_off>`, the trajectory has the horizon's shape."""
+    if row["think"]:
+        if not (row["cot"] or "").strip() or not (row["summary"] or "").strip():
+            return "a think row with an empty cot or summary"
+        if row["target_text"] != think_target(row["cot"], row["summary"]):
+            return "target_text is not built from its cot and summary"
+        if row["cot_dropped_reason"]:
+            return "a think row whose annotation was dropped"
+    elif row["target_text"] != THINK_OFF:
+        return f"a row without thought whose target_text is not exactly {THINK_OFF}"
+    trajectory = row["trajectory"] or []
+    if horizon is not None and len(trajectory) != horizon:
+        return f"trajectory has {len(trajectory)} waypoints, the horizon is {horizon}"
+    if not trajectory or not all(len(w) == 3 and all(math.isfinite(v) for v in w) for w in trajectory):
+        return "trajectory is not a list of finite (x, y, theta) waypoints"
+    return None
+
+
+_MEMORY_ENTRY = re.compile(r"\[step (\d+)\] ")
+
+
+def memory_problem(memory: str, step: int, summaries: dict[int, str]) -> str | None:
+    """Memory must be made of summaries of earlier kept steps of the same episode, in step order."""
+    if not memory:
+        return None
+    parts = _MEMORY_ENTRY.split(memory)
+    if parts[0]:
+        return "memory does not start with a [step k] entry"
+    steps = [int(k) for k in parts[1::2]]
+    if any(k >= step for k in steps):
+        return "memory holds a summary from this step or a later one"
+    if steps != sorted(set(steps)):
+        return "memory entries are not in step order"
+    if any(k not in summaries for k in steps):
+        return "memory names a step that has no kept summary in this episode"
+    rebuilt = " ".join(f"[step {k}] {summaries[k]}" for k in steps)
+    return None if rebuilt == memory else "memory text differs from the summaries it names"
+
+
+_DEEP_COLUMNS = ["episode_id", "step", "think", "cot", "summary", "memory", "target_text", "trajectory", "stop",
+                 "cot_dropped_reason"]
+
+
+def iter_rows(path: Path, columns: list[str], batch_rows: int = 2048) -> Iterator[dict[str, Any]]:
+    """Rows of a Parquet file, one record batch in memory at a time."""
+    for batch in pq.ParquetFile(path).iter_batches(batch_size=batch_rows, columns=columns):
+        yield from batch.to_pylist()
+
+
+def check_rows(out: Path, step_files: list[str], horizon: int) -> int:
+    """`verify --deep`: re-read every step row and check the row invariants; returns the rows checked."""
+    checked = 0
+    for relative in step_files:
+        episode, summaries, stopped = None, {}, False
+        for row in iter_rows(out / relative, _DEEP_COLUMNS):
+            where = f"{relative}: episode {row['episode_id']} step {row['step']}"
+            if row["episode_id"] != episode:
+                episode, summaries, stopped = row["episode_id"], {}, False
+            elif stopped:
+                raise VerifyError(f"{where}: a step after the episode's stop")
+            problem = nav_row_problem(row, horizon) or memory_problem(row["memory"] or "", row["step"], summaries)
+            if problem:
+                raise VerifyError(f"{where}: {problem}")
+            if row["think"]:
+                summaries[row["step"]] = row["summary"]
+            stopped = bool(row["stop"])
+            checked += 1
+    return checked
+
+
+def verify(out: Path, deep: bool = False) -> dict[str, Any]:
+    """Recompute the manifest of the build in `out`; raise VerifyError naming the first mismatch. `deep` also
+    re-reads every row and checks the row invariants (`check_rows`)."""
     try:
         manifest = json.loads((out / MANIFEST).read_text())
     except FileNotFoundError:
@@ -182,4 +264,7 @@ def verify(out: Path) -> dict[str, Any]:
     _check_equal("episodes rows", episode_rows, facts["episodes"])
     _check_stage_flow(manifest["stages"], facts, [f.name for f in recipe.filters])
     _check_equal("ledger reasons", ledger_reasons(out / LEDGER), facts["drops"])
+    if deep:
+        _check_equal("rows checked", check_rows(out, [e["path"] for e in files["data"]], recipe.trajectory.horizon),
+                     facts["steps"])
     return manifest

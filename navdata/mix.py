@@ -43,7 +43,14 @@ from navdata.fsutil import (
     write_text_atomic,
 )
 from navdata.manifest import FORMAT as BUILD_FORMAT
-from navdata.manifest import MANIFEST, content_hash, file_entry
+from navdata.manifest import (
+    MANIFEST,
+    VerifyError,
+    content_hash,
+    file_entry,
+    iter_rows,
+    nav_row_problem,
+)
 from navdata.plan import derive_seed, largest_remainder
 from navdata.recipe import RecipeError, ShardSpec, canonical_json, load_yaml, parse_config, recipe_to_dict
 from navdata.records import THINK_OFF, THINK_ON
@@ -197,8 +204,12 @@ def mixed_sample_id(source: str, original_id: str, turn: int = 0) -> str:
     return hashlib.sha256(f"{source}/{original_id}/{turn}".encode()).hexdigest()[:20]
 
 
+def qa_target(think: bool, cot: str, answer: str) -> str:
+    """A QA row's target: `<think_on><think>REASONING</think>ANSWER` or `<think_off>ANSWER`."""
+    return (f"{THINK_ON}<think>{cot}</think>" if think else THINK_OFF) + answer
+
+
 def qa_row(sample: QASample, source: str) -> dict[str, Any]:
-    thinking = f"{THINK_ON}<think>{sample.cot}</think>" if sample.think else THINK_OFF
     return {
         "sample_id": mixed_sample_id(source, sample.original_id, sample.turn),
         "kind": VIDEOQA,
@@ -214,7 +225,7 @@ def qa_row(sample: QASample, source: str) -> dict[str, Any]:
         "summary": "",
         "memory": "",
         "answer": sample.answer,
-        "target_text": thinking + sample.answer,
+        "target_text": qa_target(sample.think, sample.cot, sample.answer),
         "trajectory": [],
         "stop": False,
         "info": json.dumps(sample.info | {"turn": sample.turn}, sort_keys=True, default=str),
@@ -571,6 +582,76 @@ def mixed_card(spec: MixSpec, manifest: dict[str, Any]) -> str:
         *lines,
     ])
     return "---\n" + yaml.safe_dump(front, sort_keys=False) + "---\n\n" + body + "\n"
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Verifying a written mixture
+
+
+_MIX_DEEP_COLUMNS = ["sample_id", "kind", "think", "cot", "summary", "answer", "target_text", "trajectory", "frames",
+                     "frame_timestamps"]
+
+
+def _mixed_row_problem(row: dict[str, Any]) -> str | None:
+    if len(row["frames"]) != len(row["frame_timestamps"]) or not row["frames"]:
+        return "frames and frame_timestamps differ in length, or there are no frames"
+    if row["kind"] == NAV:
+        return nav_row_problem(row | {"cot_dropped_reason": ""}, None)
+    if row["kind"] != VIDEOQA:
+        return f"unknown kind {row['kind']!r}"
+    if not (row["answer"] or "").strip():
+        return "a QA row without an answer"
+    if row["trajectory"]:
+        return "a QA row with a trajectory"
+    expected = qa_target(row["think"], row["cot"], row["answer"])
+    if row["think"] and not (row["cot"] or "").strip():
+        return "a QA think row with empty reasoning"
+    return None if row["target_text"] == expected else "target_text is not built from its reasoning and answer"
+
+
+def verify_mix(out: Path, deep: bool = False) -> dict[str, Any]:
+    """Recompute a `navdata mix` output's files, hashes and counts (and with `deep`, every row's invariants);
+    raise VerifyError naming the first mismatch."""
+    out = Path(out)
+    try:
+        manifest = json.loads((out / MANIFEST).read_text())
+    except (FileNotFoundError, json.JSONDecodeError) as error:
+        raise VerifyError(f"{out / MANIFEST}: not a finished mix ({type(error).__name__})") from None
+    if manifest.get("format") != MIX_FORMAT:
+        raise VerifyError(f"format: expected {MIX_FORMAT!r}")
+    files = manifest["files"]
+    listed = {e["path"] for e in files["data"]}
+    for extra in sorted({p.relative_to(out).as_posix() for p in (out / DATA_DIR).glob("*")} - listed):
+        raise VerifyError(f"{extra}: file not listed in the manifest")
+    for entry in files["data"] + files["ledger"]:
+        path = out / entry["path"]
+        if not path.is_file():
+            raise VerifyError(f"{entry['path']}: missing")
+        for key, value in file_entry(out, path).items():
+            if entry.get(key) != value:
+                raise VerifyError(f"{entry['path']} {key}: manifest says {entry.get(key)!r}, file gives {value!r}")
+    if manifest["content_hash"] != content_hash(files["data"]):
+        raise VerifyError("content_hash: does not match the shards")
+    kinds: Counter[str] = Counter()
+    for entry in files["data"]:
+        kinds.update(pq.read_table(out / entry["path"], columns=["kind"]).column("kind").to_pylist())
+    dataset = manifest["dataset"]
+    if dict(sorted(kinds.items())) != dataset["rows_by_kind"] or sum(kinds.values()) != dataset["rows"]:
+        raise VerifyError(f"dataset.rows_by_kind: manifest says {dataset['rows_by_kind']}, files give {dict(kinds)}")
+    drops = _drop_totals(json.loads(line) for line in (out / MIX_LEDGER).read_text().splitlines())
+    if drops != dataset["drops"]:
+        raise VerifyError(f"dataset.drops: manifest says {dataset['drops']}, the ledger gives {drops}")
+    if deep:
+        seen: set[str] = set()
+        for entry in files["data"]:
+            for row in iter_rows(out / entry["path"], _MIX_DEEP_COLUMNS):
+                problem = _mixed_row_problem(row)
+                if row["sample_id"] in seen:
+                    problem = "sample_id appears twice"
+                seen.add(row["sample_id"])
+                if problem:
+                    raise VerifyError(f"{entry['path']}: sample {row['sample_id']}: {problem}")
+    return manifest
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -278,3 +278,27 @@ def test_budget_exceeded_build_stops_and_resumes_after_the_fix(tmp_path: Path) -
     annotation = verify(out)["stages"]["annotation"]
     assert annotation["annotator_errors"] == 0
     assert sent == annotation["total"]  # the unit that finished with failures was redone: nothing was cached from it
+
+
+def test_a_key_echoed_near_the_excerpt_limit_is_scrubbed_before_the_cut(monkeypatch: pytest.MonkeyPatch) -> None:
+    from annotators.openai_compat import _EXCERPT_CHARS, validate_answer
+
+    secret = "sk-test-SECRET-0123456789abcdef"
+    monkeypatch.setenv("NAV_TEST_KEY", secret)
+    annotator = _annotator("http://127.0.0.1:9/v1", api_key_env="NAV_TEST_KEY")
+    for offset in range(_EXCERPT_CHARS - len(secret), _EXCERPT_CHARS + 1):
+        body = (b"x" * (offset - 7)) + f"Bearer {secret} and more".encode()  # not JSON: a malformed answer
+        attempt = validate_answer(body, annotator._scrub)
+        assert attempt.error == "malformed" and len(attempt.text) <= _EXCERPT_CHARS
+        assert secret[:4] not in attempt.text.replace("x", ""), offset  # not even the key's first characters
+
+
+def test_a_key_with_a_trailing_newline_is_the_key(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    secret = "sk-test-newline"
+    env = os.environ | {"NAV_TEST_KEY": secret}
+    with VLMServer("--mode", "good", "--api-key-env", "NAV_TEST_KEY", env=env) as server:
+        monkeypatch.setenv("NAV_TEST_KEY", secret + "\n")
+        _annotator(server.url, api_key_env="NAV_TEST_KEY").probe()  # accepted, not "cannot reach"
+        monkeypatch.setenv("NAV_TEST_KEY", "sk test")
+        with pytest.raises(AnnotatorUnavailable, match="white space or control characters"):
+            _annotator(server.url, api_key_env="NAV_TEST_KEY").probe()

@@ -42,8 +42,9 @@ RECIPE = TINY | {
 }
 SCRIPT = "<script>alert(1)</script>"
 ESCAPED = "&lt;script&gt;alert(1)&lt;/script&gt;"
-FLIP = {"forward": "turn left", "turn left": "turn right", "turn right": "forward", "stop": "forward"}
-_DECISION = re.compile(r"decision\s*:\s*(forward|turn left|turn right|stop)\b", re.IGNORECASE)
+FLIP = {"forward": "turn left", "turn left": "turn right", "turn right": "forward", "wait": "forward",
+        "stop": "forward"}
+_DECISION = re.compile(r"decision\s*:\s*(forward|turn left|turn right|wait|stop)\b", re.IGNORECASE)
 _FIGURES = re.compile(r'<script type="application/json" id="audit-figures">(.*?)</script>', re.DOTALL)
 
 
@@ -308,6 +309,13 @@ def test_rater_round_trip(built: tuple[Path, Path], tmp_path: Path) -> None:
     agree = want["good", "kept"] + want["bad", "dropped"]
     assert ratings["agreement"] == pytest.approx(agree / 9) and (ratings["rated"], ratings["unrated"]) == (9, 1)
     assert "Human ratings against the filters" in out.read_text()
+    # the same rater rating a sample again corrects the first verdict: still 9 ratings, the later one counts
+    again = dict(lines[0], verdict="bad" if lines[0]["verdict"] == "good" else "good")
+    rated.write_text(rated.read_text() + json.dumps(again) + "\n")
+    assert main(["audit", str(a), "--out", str(out), "--import-ratings", str(rated), "--sample", "1"]) == 0
+    recounted = _figures(out.read_text())["ratings"]
+    assert (recounted["rated"], recounted["unrated"]) == (9, 1)
+    assert sum(n for row in recounted["confusion"].values() for n in row.values()) == 9
 
 
 def _fails_with_one_line(argv: list[str], capsys: pytest.CaptureFixture[str], needle: str) -> None:
@@ -330,7 +338,9 @@ def test_bad_input_is_one_line_and_exit_2(built: tuple[Path, Path], tmp_path: Pa
                                                                           "verdict": "meh"}) + "\n",
            "another dataset's sample": json.dumps({"sample_id": "0" * 20, "verdict": "good"}) + "\n",
            "nothing rated": json.dumps({"sample_id": step["sample_id"], "verdict": None}) + "\n"}
-    needles = ["not a JSON line", "verdict must be one of", "is not an annotation of", "no rated lines"]
+    bad["nested too deeply"] = "[" * 200_000 + "\n"
+    needles = ["not a JSON line", "verdict must be one of", "is not an annotation of", "no rated lines",
+               "not a JSON line"]
     for k, (text, needle) in enumerate(zip(bad.values(), needles, strict=True)):
         path = tmp_path / f"bad{k}.jsonl"
         path.write_text(text)

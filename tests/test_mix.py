@@ -19,7 +19,17 @@ from videoqa_fixtures import write_json, write_llava_source, write_scanqa_source
 
 from navdata.build import build
 from navdata.cli import main
-from navdata.mix import MIXED_FEATURES, MixError, load_mix, mix, mix_counts, parse_mix, stream_mixture
+from navdata.manifest import VerifyError
+from navdata.mix import (
+    MIXED_FEATURES,
+    MixError,
+    load_mix,
+    mix,
+    mix_counts,
+    parse_mix,
+    stream_mixture,
+    verify_mix,
+)
 from navdata.recipe import RecipeError
 
 NAV_HISTORY = 3
@@ -251,3 +261,32 @@ def test_parse_mix_rejects_duplicate_names(sources: dict[str, Path]) -> None:
 def test_the_example_spec_is_valid() -> None:
     spec = load_mix(Path(__file__).resolve().parent.parent / "manifests/mix-example.yaml")
     assert [s.kind for s in spec.sources] == ["nav", "videoqa", "videoqa", "videoqa"]
+
+
+def test_verify_checks_a_mix_and_deep_catches_a_crafted_row(mixed: Path, tmp_path: Path) -> None:
+    import shutil
+
+    import pyarrow as pa
+
+    from navdata.fsutil import sha256_file
+    from navdata.manifest import content_hash
+
+    assert verify_mix(mixed, deep=True)["format"] == "nav-adacot-mix/1"
+    assert main(["verify", str(mixed), "--deep"]) == 0
+    copy = tmp_path / "copy"
+    shutil.copytree(mixed, copy)
+    manifest = json.loads((copy / "manifest.json").read_text())
+    entry = manifest["files"]["data"][0]
+    path = copy / entry["path"]
+    table = pq.read_table(path)
+    rows = table.to_pylist()
+    qa = next(r for r in rows if r["kind"] == "videoqa")
+    qa["target_text"] = "<think_off>a different answer"
+    pq.write_table(pa.Table.from_pylist(rows, schema=table.schema), path)
+    entry |= {"sha256": sha256_file(path), "bytes": path.stat().st_size}
+    manifest["content_hash"] = content_hash(manifest["files"]["data"])
+    (copy / "manifest.json").write_text(json.dumps(manifest))
+    verify_mix(copy)  # files and manifest agree
+    with pytest.raises(VerifyError, match="target_text is not built from its reasoning and answer"):
+        verify_mix(copy, deep=True)
+    assert main(["verify", str(copy), "--deep"]) == 1

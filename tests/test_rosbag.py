@@ -179,6 +179,7 @@ def _copy(path: Path, to: Path) -> Path:
     ("privileged", "simulator facts"),
     ("grounding_filter", "filter grounding judges against simulator facts"),
     ("bad_option", "annotator.options.max_in_flight: must be an integer"),
+    ("symlink_loop", "cannot resolve the bag path"),
 ])
 def test_bad_bags_and_options_are_one_line_exit_2_and_leave_nothing(case: str, needle: str, bags: dict[str, Path],
                                                                    server: VLMServer, tmp_path: Path,
@@ -198,6 +199,9 @@ def test_bad_bags_and_options_are_one_line_exit_2_and_leave_nothing(case: str, n
         flags = ["--filter", "format", "--filter", "grounding"]
     elif case == "bad_option":
         extra.append("max_in_flight=many")
+    elif case == "symlink_loop":
+        bag = tmp_path / "loop.bag"
+        bag.symlink_to(tmp_path / "loop.bag")
     out = tmp_path / "out"
     args = ["ingest-rosbag", str(bag), "--out", str(out), "--image-topic", topic, "--odom-topic", "/odom",
             "--instruction", "Go.", *flags, *[a for o in extra for a in ("--annotator-option", o)], "--quiet"]

@@ -127,3 +127,25 @@ def test_media_paths_cannot_leave_the_media_root(tmp_path: Path) -> None:
     (tmp_path / "media").mkdir()
     samples, drops = _records("llava_video_178k", write_json(tmp_path / "a.json", rows), tmp_path / "media")
     assert not samples and drops[0].reason == "bad_row" and "leaves the media root" in drops[0].detail
+
+
+def test_frame_files_that_link_out_of_the_media_root_are_refused(tmp_path: Path) -> None:
+    annotation, media = write_scanqa_source(tmp_path)
+    outside = tmp_path / "secret.jpg"
+    cv2.imwrite(str(outside), np.zeros((8, 8, 3), np.uint8))
+    (media / "scene0000_00" / "color" / "99.jpg").symlink_to(outside)
+    samples, drops = _records("scanqa", annotation, media)
+    scene0 = [d for d in drops if d.original_id.startswith("train-scene0000")]
+    assert scene0 and all(d.reason == "bad_row" and "leaves the media root" in d.detail for d in scene0)
+    assert not any(s.original_id.startswith("train-scene0000") for s in samples)
+
+
+def test_deeply_nested_annotation_json_is_one_error(tmp_path: Path) -> None:
+    nested = tmp_path / "nested.json"
+    nested.write_text("[" * 200_000)
+    with pytest.raises(ValueError, match="nested too deeply"):
+        _records("llava_video_178k", nested, tmp_path)
+    lines = tmp_path / "nested.jsonl"
+    lines.write_text("[" * 200_000 + "\n")
+    samples, drops = _records("llava_video_178k", lines, tmp_path)
+    assert not samples and [d.reason for d in drops] == ["bad_json"]
