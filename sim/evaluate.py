@@ -3,6 +3,7 @@ and the NMPC drives the robot along them in the simulator, with collision checks
 
 from __future__ import annotations
 
+import dataclasses
 import math
 from collections.abc import Callable, Sequence
 from dataclasses import asdict, dataclass
@@ -31,6 +32,7 @@ from sim.rollout import (
     make_specs,
     place_people,
     plan_goal_poses,
+    run_expert,
     stage_people,
     to_robot_frame,
     with_goal_image,
@@ -109,6 +111,32 @@ class ExpertPolicy:
         return joined[: self.cfg.horizon]
 
 
+class ExplorePolicy(ExpertPolicy):
+    """The exploring expert in closed loop: its search as planned from the start (what it sees there depends only on
+    where it stands), waypoint by waypoint, then the shortest-path expert from the true pose once the goal was in
+    view. Tracking is the expert's."""
+
+    name = "explore"
+
+    def reset(self, context: EpisodeContext) -> None:
+        super().reset(context)
+        self.search: list[Pose] = []
+        self.k = 0
+        if context.task != "track":
+            spec: EpisodeSpec = self.state["spec"]
+            episode = run_expert(self.state["scene"], dataclasses.replace(spec, expert="explore"), self.cfg)
+            seen = episode.info["search"]["goal_seen_at"]
+            self.search = [s.pose for s in episode.steps[: len(episode.steps) if seen is None else seen + 1]]
+
+    def act(self, observations: Sequence[Observation], instruction: str) -> Action:
+        if self.k + 1 >= len(self.search):
+            return super().act(observations, instruction)
+        self.k += 1
+        ahead = np.array([p.as_tuple() for p in self.search[self.k:]])
+        return Action(to_robot_frame(self.state["pose"](), ahead[np.minimum(np.arange(self.cfg.horizon),
+                                                                             len(ahead) - 1)]))
+
+
 class RandomPolicy:
     """Drives forward and turns at random and stops at random: the floor any learned policy must beat."""
 
@@ -139,6 +167,7 @@ class RandomPolicy:
 
 register_policy("expert", lambda cfg, seed, **options: ExpertPolicy(cfg))
 register_policy("random", lambda cfg, seed, **options: RandomPolicy(cfg, seed))
+register_policy("explore", lambda cfg, seed, **options: ExplorePolicy(cfg))
 
 
 def _pushes_in(scene: Scene, here: Pose, there: Pose) -> bool:

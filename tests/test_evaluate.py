@@ -7,7 +7,7 @@ import math
 import numpy as np
 import pytest
 
-from sim.evaluate import Action, Evaluator, ExpertPolicy, RandomPolicy, aggregate
+from sim.evaluate import Action, Evaluator, ExpertPolicy, ExplorePolicy, RandomPolicy, aggregate
 from sim.rollout import RolloutConfig, Scene, make_specs
 
 CFG = RolloutConfig(width=64, height=64)
@@ -66,6 +66,21 @@ def test_expert_succeeds_with_high_spl(scene):
         assert result.d_end < 0.1
         assert 0.8 < result.spl <= 1.0
         assert result.collisions == 0
+
+
+def test_exploring_expert_succeeds_in_closed_loop_with_lower_spl(scene):
+    """It searches before it has seen the goal, so it drives farther than the shortest path for the same success."""
+    ev = Evaluator(CFG)
+    explore, shortest = [], []
+    for task in ("objectnav", "imagenav", "ovon"):
+        for index in (0, 1):
+            spec = _spec(scene, task, index)
+            explore.append(ev.run_episode(scene, spec, ExplorePolicy(CFG)))
+            shortest.append(ev.run_episode(scene, spec, ExpertPolicy(CFG)))
+    assert all(r.success == 1.0 and r.collisions == 0 for r in explore), explore
+    assert all(e.path_length >= s.path_length - 0.3 for e, s in zip(explore, shortest, strict=True))
+    assert np.mean([r.spl for r in explore]) < np.mean([r.spl for r in shortest])
+    assert sum(r.steps for r in explore) > sum(r.steps for r in shortest)
 
 
 def test_success_requires_stop(scene):
