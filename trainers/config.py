@@ -64,15 +64,18 @@ class TrainConfig:
     weight_decay: float = 0.01
     warmup_steps: int = 2
     max_steps: int = 4
+    schedule_steps: int = 0  # the cosine's horizon (0: max_steps); fixed, a run may later be extended exactly
     max_grad_norm: float = 1.0
     time_budget_min: float = 0.0  # stop with a checkpoint once this much training time has passed (0: none)
     save_every: int = 2
     log_every: int = 1
     num_workers: int = 0
+    torch_threads: int = 0  # intra-op threads (0: torch's default); 1 is faster on an oversubscribed CPU
+    train_episodes: int = 0  # a seeded subset of each build's train episodes (0: all); a mix's rows are all used
     seed: int = 0
 
     def digest(self, ignore: tuple[str, ...] = ("max_steps", "time_budget_min", "save_every", "log_every",
-                                                "num_workers")) -> str:
+                                                "num_workers", "torch_threads")) -> str:
         """Hash of what decides the weights: a resumed run must match it (step limits may change)."""
         data = {k: v for k, v in asdict(self).items() if k not in ignore}
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]

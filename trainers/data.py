@@ -60,15 +60,14 @@ class SampleSpec:
 
 
 def dynamic_fps(timestamps: Sequence[float], current: int, cfg: HistoryConfig) -> list[int]:
-    """History frames kept before `current` (oldest first): walking back in time, a frame is kept when it lies at
-    least 1 / f_s(age) seconds before the last kept one, f_s = f_max * exp(-age / stability): dense for recent
-    frames, sparse for old ones, at most `max_frames`."""
+    """History frames kept before `current` (oldest first): walking back in time from the last kept frame, of age
+    a, the next one kept lies at least 1 / f_s(a) seconds earlier, f_s(a) = f_max * exp(-a / stability): dense for
+    recent frames, sparse for old ones, at most `max_frames`."""
     now, kept, last = timestamps[current], [], timestamps[current]
     for i in range(current - 1, -1, -1):
         if len(kept) >= cfg.max_frames:
             break
-        age = now - timestamps[i]
-        if last - timestamps[i] >= 1.0 / (cfg.f_max * math.exp(-age / cfg.stability)) - 1e-6:
+        if last - timestamps[i] >= 1.0 / (cfg.f_max * math.exp(-(now - last) / cfg.stability)) - 1e-6:
             kept.append(i)
             last = timestamps[i]
     return kept[::-1]
@@ -84,7 +83,11 @@ def format_memory(entries: Sequence[tuple[int, str]]) -> str:
     return " ".join(f"[step {k}] {text}" for k, text in entries)
 
 
-def _manifest(path: Path) -> dict[str, Any]:
+def read_manifest(path: str | Path) -> dict[str, Any]:
+    """The manifest of a published build or mix; a folder that is not one is a one-line ValueError."""
+    path = Path(path)
+    if not (path / "data").is_dir():
+        raise ValueError(f"--data {path}: no data/ folder of parquet shards")
     try:
         return json.loads((path / "manifest.json").read_text())
     except FileNotFoundError:
@@ -96,11 +99,10 @@ def _manifest(path: Path) -> dict[str, Any]:
 class Source:
     """One published dataset directory: a build (steps + episodes) or a mix."""
 
-    def __init__(self, index: int, path: str | Path, cache_dir: str | Path | None = None, split: str = "train"):
+    def __init__(self, index: int, path: str | Path, cache_dir: str | Path | None = None, split: str = "train",
+                 episodes: int = 0, seed: int = 0):
         self.index, self.path = index, Path(path)
-        if not (self.path / "data").is_dir():
-            raise ValueError(f"--data {path}: no data/ folder of parquet shards")
-        manifest = _manifest(self.path)
+        manifest = read_manifest(self.path)
         self.provenance = {"path": str(self.path), "content_hash": manifest.get("content_hash", ""),
                            "recipe_hash": manifest.get("recipe_hash") or manifest.get("mix_hash", "")}
         cache = None if cache_dir is None else str(cache_dir)
@@ -120,6 +122,11 @@ class Source:
         else:
             self.images = table.select_columns(["image"]).cast_column("image", Image(decode=False))
             self._index_episodes(split, cache)
+        self.rows = np.arange(len(self.meta))  # the rows this source trains on
+        if episodes and not self.is_mix and episodes < len(self.episode_rows):
+            names = sorted(self.episode_rows)
+            chosen = np.random.default_rng(seed).choice(len(names), episodes, replace=False)
+            self.rows = np.sort(np.concatenate([self.episode_rows[names[i]] for i in chosen]))
 
     def _index_episodes(self, split: str, cache: str | None) -> None:
         """Rows of each episode in step order, and the goal photo row of each imagenav episode."""
@@ -145,8 +152,10 @@ class Source:
         if self.is_mix:
             return [FrameRef(self.index, "mix", r, k) for r, ts in enumerate(self.meta["frame_timestamps"])
                     for k in range(len(ts))]
-        steps = [FrameRef(self.index, "step", r) for r in range(len(self))]
-        return steps + [FrameRef(self.index, "goal", g) for g in sorted(self.goal_of.values())]
+        used = self.meta["episode_id"].iloc[self.rows]
+        goals = sorted({self.goal_of[e] for e in used if e in self.goal_of})
+        return [FrameRef(self.index, "step", int(r)) for r in self.rows] + [FrameRef(self.index, "goal", g)
+                                                                            for g in goals]
 
     def jpeg(self, ref: FrameRef) -> bytes:
         if ref.kind == "step":
@@ -233,7 +242,7 @@ class NavDataset(Dataset):
                  features: FeatureCache | None = None):
         self.sources, self.cfg, self.full_side, self.features = list(sources), cfg, full_side, features
         self.prompts = PromptBuilder(tokenizer, cfg)
-        self.items = [(s.index, r) for s in self.sources for r in range(len(s))]
+        self.items = [(s.index, int(r)) for s in self.sources for r in s.rows]
 
     def __len__(self) -> int:
         return len(self.items)

@@ -52,7 +52,7 @@ class CheckpointPolicy:
 
     def _step(self, embeds: torch.Tensor, cache: DynamicCache) -> torch.Tensor:
         """Feed embeddings (1, T, H) through the LM body with the cache; the last hidden state (1, H)."""
-        out = self.model.decoder()(inputs_embeds=embeds, past_key_values=cache, use_cache=True)
+        out = self.model.decoder()(inputs_embeds=embeds, cache=cache, use_cache=True)
         return out.last_hidden_state[:, -1]
 
     def _token(self, token: int) -> torch.Tensor:

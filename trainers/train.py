@@ -91,10 +91,12 @@ def make_tokenizer(cfg: TrainConfig, sources: Sequence[Source], folder: Path) ->
 def lr_lambda(cfg: TrainConfig) -> Any:
     """Linear warmup to the peak, then cosine decay to 10 % of it at max_steps."""
 
+    horizon = cfg.schedule_steps or cfg.max_steps
+
     def f(step: int) -> float:
         if step < cfg.warmup_steps:
             return (step + 1) / cfg.warmup_steps
-        progress = min(1.0, (step - cfg.warmup_steps) / max(1, cfg.max_steps - cfg.warmup_steps))
+        progress = min(1.0, (step - cfg.warmup_steps) / max(1, horizon - cfg.warmup_steps))
         return 0.1 + 0.9 * 0.5 * (1.0 + math.cos(math.pi * progress))
 
     return f
@@ -145,7 +147,7 @@ def load_checkpoint(path: str | Path, device: str | torch.device = "cpu") -> tup
 
 def _feature_folder(run: Path, cfg: TrainConfig, sources: Sequence[Source]) -> Path:
     key = json.dumps([cfg.model.vision, cfg.model.image_size, [s.provenance["content_hash"] for s in sources],
-                      [s.provenance["path"] for s in sources]])
+                      [s.provenance["path"] for s in sources], cfg.train_episodes, cfg.seed])
     return run / "features" / hashlib.sha256(key.encode()).hexdigest()[:16]
 
 
@@ -174,7 +176,10 @@ def train(cfg: TrainConfig, data: Sequence[str | Path], run: str | Path, progres
     rank, world, device = _distributed()
     main = rank == 0
     run.mkdir(parents=True, exist_ok=True)
-    sources = [Source(i, d, cache_dir=run / "hf_cache") for i, d in enumerate(data)]
+    if cfg.torch_threads:
+        torch.set_num_threads(cfg.torch_threads)
+    sources = [Source(i, d, cache_dir=run / "hf_cache", episodes=cfg.train_episodes, seed=cfg.seed)
+               for i, d in enumerate(data)]
     provenance = [s.provenance for s in sources]
     if main:  # rank 0 makes the tokenizer; the others read it
         _check_run(run, cfg, provenance)

@@ -1,0 +1,82 @@
+"""`navdata train` and the `checkpoint` policy of `navdata eval`: the CLI's side of trainers/.
+
+`register(subparsers)` adds `train`; `register_checkpoint_policy()` puts `checkpoint` in sim's policy registry (the
+trainer is imported only when such a policy is built); `add_eval_flags` / `policy_options` carry `--checkpoint`.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+from typing import Any
+
+from navdata.cli_args import fail, int_within
+
+
+def run_train(args: argparse.Namespace) -> int:
+    from navdata.fsutil import OutputRefused, claim_output
+    from trainers.config import PRESETS, load_config
+    from trainers.data import read_manifest
+    from trainers.train import train
+
+    if args.config is None and args.preset is None:
+        return fail(f"navdata train: give a CONFIG.yaml or --preset ({', '.join(PRESETS)})")
+    overrides = {"max_steps": args.max_steps} if args.max_steps else {}
+    cfg = load_config(args.config, args.preset, overrides)  # a bad config: ValueError, one line, exit 2
+    for d in args.data:  # before the output is claimed: bad data leaves nothing behind
+        read_manifest(d)
+    try:
+        owned = claim_output(Path(args.out), "train", subfolders=("checkpoints", "features"))
+    except OutputRefused as error:
+        return fail(f"navdata train: {error}")
+    with owned:
+        if owned.record.get("command") != "train":
+            return fail(f"navdata train: --out {args.out} holds a navdata {owned.record.get('command')} output, "
+                        "not a training run")
+        figures = train(cfg, args.data, args.out, progress=not args.quiet)
+    print("  " + "  ".join(f"{k}={v}" for k, v in figures.items()))
+    print(f"  checkpoint  {Path(args.out) / 'checkpoints' / 'last'}")
+    return 0
+
+
+def register(sub: Any) -> None:
+    tr = sub.add_parser(
+        "train", help="train a VLA on navdata build / mix outputs (rerun the same line to resume)",
+        description="Train the vision-language-action model of trainers/ on the train split of published shards. "
+        "Checkpoints go to OUT/checkpoints/<step>/ with a `last` pointer; rerunning the same command resumes "
+        "exactly where the last checkpoint left off.")
+    tr.add_argument("config", nargs="?", default=None, help="training config (manifests/train-*.yaml)")
+    tr.add_argument("--data", action="append", required=True, metavar="DIR",
+                    help="a navdata build or mix output (repeatable)")
+    tr.add_argument("--out", required=True, metavar="RUN", help="run folder: checkpoints, metrics, feature cache")
+    tr.add_argument("--preset", default=None, choices=("tiny", "compact", "smol", "large"),
+                    help="preset (overrides the config's preset: key)")
+    tr.add_argument("--max-steps", type=int_within(1), default=None, metavar="N", help="optimizer steps in all")
+    tr.add_argument("--quiet", action="store_true", help="no progress bar")
+    tr.set_defaults(handler=run_train)
+
+
+def _checkpoint_factory(cfg: Any, seed: int, **options: Any) -> Any:
+    from trainers.policy import checkpoint_policy
+
+    return checkpoint_policy(cfg, seed, **options)
+
+
+def register_checkpoint_policy() -> None:
+    from sim.policy import register_policy
+
+    register_policy("checkpoint", _checkpoint_factory)
+
+
+def add_eval_flags(ev: argparse.ArgumentParser) -> None:
+    ev.add_argument("--checkpoint", default=None, metavar="DIR",
+                    help="with --policy checkpoint: a training checkpoint, e.g. RUN/checkpoints/last")
+
+
+def policy_options(args: argparse.Namespace) -> dict[str, Any]:
+    """Options for the chosen policy's factory."""
+    if args.policy == "checkpoint":
+        return {"checkpoint": args.checkpoint}
+    if args.checkpoint:
+        raise ValueError("--checkpoint is only for --policy checkpoint")
+    return {}

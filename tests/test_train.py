@@ -1,0 +1,217 @@
+"""trainers/ on a real (tiny) navdata build and a mix with video QA: data windows, tokenisation, exact resume,
+checkpoints driven in closed loop by `navdata eval`, one-line failures, and pretrained weights loading whole."""
+
+from __future__ import annotations
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+import yaml
+from safetensors.torch import load_file
+from test_build import tiny_recipe
+from videoqa_fixtures import write_llava_source
+
+from navdata.build import build
+from trainers.config import HistoryConfig, load_config
+from trainers.data import NavDataset, Source, collate, decode_jpeg, dynamic_fps, format_memory
+from trainers.model import build_model, loss_terms
+from trainers.tokenizer import ADACOT_TOKENS, train_bpe
+from trainers.train import train
+
+
+def navdata(*args: str) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, "-m", "navdata.cli", *args], capture_output=True, text=True, timeout=300)
+
+
+@pytest.fixture(scope="module")
+def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    out = tmp_path_factory.mktemp("train") / "nav"
+    build(tiny_recipe(limit_episodes=8, splits={"train": 1.0, "val": 0.0, "test": 0.0}), out, progress=False)
+    return out
+
+
+@pytest.fixture(scope="module")
+def source(built: Path, tmp_path_factory: pytest.TempPathFactory) -> Source:
+    return Source(0, built, cache_dir=tmp_path_factory.mktemp("hf"))
+
+
+@pytest.fixture(scope="module")
+def tokenizer(source: Source):
+    return train_bpe(list(source.meta["instruction"]) + list(source.meta["target_text"]), 400)
+
+
+def tiny(**changes: object):
+    return load_config(preset="tiny", overrides={"schedule_steps": 4, **changes})
+
+
+def test_dynamic_fps_is_dense_for_recent_frames_and_sparse_for_old_ones() -> None:
+    cfg = HistoryConfig(f_max=2.0, stability=4.0, max_frames=6)
+    stamps = [0.5 * i for i in range(60)]
+    kept = dynamic_fps(stamps, 59, cfg)
+    assert len(kept) == 6 and kept == sorted(kept) and kept[-1] == 58  # the previous frame is always kept
+    gaps = np.diff([59, *kept[::-1]]) * -1
+    assert (np.diff(gaps) >= 0).all() and gaps[-1] > gaps[0]  # gaps grow with age
+    assert dynamic_fps(stamps, 0, cfg) == []
+
+
+def test_history_stays_in_its_episode_and_imagenav_samples_carry_the_goal_photo(source: Source) -> None:
+    meta = source.meta
+    imagenav = 0
+    for row in range(len(source)):
+        spec = source.spec(row, HistoryConfig(max_frames=8, stability=2.0))
+        rows = [r.row for r in spec.frames]
+        assert rows[-1] == row
+        assert set(meta["episode_id"].iloc[rows]) == {meta["episode_id"].iloc[row]}
+        steps = list(meta["step"].iloc[rows])
+        assert steps == sorted(set(steps)) and steps[-1] == meta["step"].iloc[row]
+        assert spec.ages[-1] == 0.0 and all(a > 0 for a in spec.ages[:-1])
+        if meta["task"].iloc[row] == "imagenav":
+            imagenav += 1
+            assert spec.goal is not None
+            goal = decode_jpeg(source.jpeg(spec.goal), 64)
+            assert goal.shape == (64, 64, 3) and goal.std() > 0
+        else:
+            assert spec.goal is None
+    assert imagenav > 0
+
+
+def test_think_and_non_think_targets_tokenise_as_specified(source: Source, tokenizer) -> None:
+    ds = NavDataset([source], tiny(), tokenizer, full_side=2)
+    vocab = tokenizer.get_vocab()
+    ids = {t: vocab[t] for t in (*ADACOT_TOKENS, "<action>", "<eos>")}
+    text = "<think_on><think>A sofa ahead. Decision: go straight.</think><summary>In the living room.</summary>"
+    think = ds.prompts.target(text, "nav", 200)
+    assert think[:2] == [ids["<think_on>"], ids["<think>"]] and think[-2:] == [ids["</summary>"], ids["<action>"]]
+    assert ids["</think>"] in think and ids["<summary>"] in think
+    assert tokenizer.decode(think[2:think.index(ids["</think>"])]) == "A sofa ahead. Decision: go straight."
+    assert ds.prompts.target("<think_off>", "nav", 200) == [ids["<think_off>"], ids["<action>"]]
+    assert ds.prompts.target("<think_off>yes", "videoqa", 200)[-1] == ids["<eos>"]
+    no_cot = NavDataset([source], tiny(use_think=False), tokenizer, full_side=2)
+    assert no_cot.prompts.target(text, "nav", 200) == [ids["<think_off>"], ids["<action>"]]
+    assert no_cot.prompts.target("<think_on><think>why</think>blue", "videoqa", 200)[:-1] == \
+        tokenizer("<think_off>blue", add_special_tokens=False)["input_ids"]
+    assert format_memory([(0, "a"), (4, "b")]) == "[step 0] a [step 4] b"
+
+
+def test_memory_ablation_drops_memory_from_the_prompt(source: Source, tokenizer) -> None:
+    with_memory = NavDataset([source], tiny(), tokenizer, full_side=2)
+    without = NavDataset([source], tiny(use_memory=False), tokenizer, full_side=2)
+    row = int(np.flatnonzero(source.meta["memory"].str.len() > 0)[0])
+    assert len(with_memory[row]["prompt_ids"]) > len(without[row]["prompt_ids"]) == \
+        len(without.prompts.prompt(source.meta["instruction"].iloc[row], ""))
+
+
+def test_tiny_trains_two_steps_then_resumes_to_four_like_four_uninterrupted(built: Path, tmp_path: Path) -> None:
+    first = train(tiny(max_steps=2), [built], tmp_path / "a", progress=False)
+    assert first["step"] == 2
+    resumed = train(tiny(max_steps=4), [built], tmp_path / "a", progress=False)
+    straight = train(tiny(max_steps=4), [built], tmp_path / "b", progress=False)
+    assert resumed["step"] == straight["step"] == 4
+    a = load_file(tmp_path / "a/checkpoints/last/model.safetensors")
+    b = load_file(tmp_path / "b/checkpoints/last/model.safetensors")
+    assert a.keys() == b.keys()
+    assert all(torch.equal(a[k], b[k]) for k in a)
+    two = load_file(tmp_path / "a/checkpoints/000002/model.safetensors")
+    assert not all(torch.equal(two[k], a[k]) for k in a)  # steps 3-4 did change the weights
+    lines = [json.loads(x) for x in (tmp_path / "a/metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [1, 2, 3, 4]
+    assert {"loss", "mse", "stop", "ce", "lr"} <= lines[-1].keys()
+    meta = json.loads((tmp_path / "a/checkpoints/last/config.json").read_text())
+    manifest = json.loads((built / "manifest.json").read_text())
+    assert meta["data"][0]["content_hash"] == manifest["content_hash"]
+    assert meta["data"][0]["recipe_hash"] == manifest["recipe_hash"]
+    assert (tmp_path / "a/checkpoints/last/tokenizer/tokenizer.json").is_file()
+    assert (tmp_path / "a/checkpoints/last/training_state.pt").is_file()
+
+
+def test_a_checkpoint_drives_navdata_eval_in_closed_loop(built: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    proc = navdata("train", "--preset", "tiny", "--data", str(built), "--out", str(run), "--quiet")
+    assert proc.returncode == 0, proc.stderr
+    assert (run / "checkpoints/last/model.safetensors").is_file()
+    again = navdata("train", "--preset", "tiny", "--data", str(built), "--out", str(run), "--quiet")
+    assert again.returncode == 0 and "step=4" in again.stdout  # a rerun resumes: nothing left to do
+    out = tmp_path / "r.json"
+    proc = navdata("eval", "--policy", "checkpoint", "--checkpoint", str(run / "checkpoints/last"), "--task",
+                   "track", "--episodes", "1", "--resolution", "64", "--quiet", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads(out.read_text())
+    assert record["aggregate"]["episodes"] == 1 and record["policy"] == "checkpoint"
+    assert record["policy_stats"]["checkpoint_step"] == 4
+    assert record["policy_stats"].get("no_think_steps", 0) + record["policy_stats"].get("think_steps", 0) > 0
+
+
+def test_bad_config_data_or_output_is_one_line_and_exit_2(built: Path, tmp_path: Path) -> None:
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(yaml.safe_dump({"preset": "tiny", "model": {"hidden_sise": 8}}))
+    proc = navdata("train", str(bad), "--data", str(built), "--out", str(tmp_path / "r1"))
+    assert proc.returncode == 2 and "model.hidden_sise" in proc.stderr
+    assert len(proc.stderr.strip().splitlines()) == 1
+    proc = navdata("train", "--preset", "tiny", "--data", str(tmp_path), "--out", str(tmp_path / "r2"))
+    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "no data/" in proc.stderr
+    assert not (tmp_path / "r2").exists()
+    foreign = tmp_path / "foreign"
+    foreign.mkdir()
+    (foreign / "notes.txt").write_text("mine")
+    proc = navdata("train", "--preset", "tiny", "--data", str(built), "--out", str(foreign))
+    assert proc.returncode == 2 and "not written by navdata" in proc.stderr
+    assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+    proc = navdata("eval", "--policy", "checkpoint", "--task", "track", "--episodes", "1")
+    assert proc.returncode == 2 and "--checkpoint" in proc.stderr
+
+
+def test_a_mix_with_video_qa_rows_trains(built: Path, tmp_path: Path) -> None:
+    llava, media = write_llava_source(tmp_path)
+    spec = {"name": "nav-qa", "seed": 1, "nav_history_frames": 4, "video": {"fps": 1.0, "max_frames": 4,
+                                                                           "max_side": 64},
+            "sources": [{"name": "nav", "kind": "nav", "path": str(built), "ratio": 0.5},
+                        {"name": "llava", "kind": "videoqa", "format": "llava_video_178k",
+                         "annotations": [str(llava)], "media_root": str(media), "ratio": 0.5}]}
+    (tmp_path / "mix.yaml").write_text(yaml.safe_dump(spec))
+    proc = navdata("mix", str(tmp_path / "mix.yaml"), "--out", str(tmp_path / "mix"))
+    assert proc.returncode == 0, proc.stderr
+    mix = Source(0, tmp_path / "mix", cache_dir=tmp_path / "hf")
+    assert mix.is_mix and set(mix.meta["kind"]) == {"nav", "videoqa"}
+    cfg = tiny()
+    tokenizer = train_bpe(list(mix.meta["prompt"]) + list(mix.meta["target_text"]), 400)
+    ds = NavDataset([mix], cfg, tokenizer, full_side=2)
+    qa = [ds[i] for i in np.flatnonzero(mix.meta["kind"] == "videoqa")[:2]]
+    assert not any(item["has_action"] for item in qa)
+    torch.manual_seed(0)
+    model = build_model(cfg, tokenizer)
+    batch = collate(qa)
+    terms = loss_terms(model(batch), batch, cfg)
+    assert float(terms["mse"]) == 0.0 and float(terms["ce_qa"]) > 0 and "ce_nav" not in terms
+    assert torch.isclose(terms["loss"], (1 - cfg.alpha) * terms["ce"])
+    figures = train(tiny(max_steps=3, batch_size=4), [tmp_path / "mix"], tmp_path / "run", progress=False)
+    assert figures["step"] == 3 and np.isfinite(figures["loss"])
+
+
+def test_pretrained_lite0_loads_every_key_and_sees_pictures() -> None:
+    from trainers.vision import EfficientNetLite0, lite0_weights_path, pretrained_lite0
+
+    state = torch.load(lite0_weights_path(), map_location="cpu", weights_only=False)
+    result = EfficientNetLite0().load_state_dict(state, strict=False)
+    assert not result.missing_keys and not result.unexpected_keys and len(state) == 296
+    model = pretrained_lite0()
+    frames = torch.from_numpy(np.random.default_rng(0).integers(0, 255, (2, 128, 128, 3), dtype=np.uint8))
+    with torch.no_grad():
+        feats = model(frames)
+    assert feats.shape == (2, 320, 4, 4) and torch.isfinite(feats).all()
+
+
+def test_smol_lm_loads_offline_from_the_gguf_with_every_key(source: Source) -> None:
+    pytest.importorskip("gguf")
+    from transformers import AutoModelForCausalLM
+
+    from trainers.model import SMOLLM2_GGUF, smollm2_dir
+
+    lm, info = AutoModelForCausalLM.from_pretrained(str(smollm2_dir()), gguf_file=SMOLLM2_GGUF,
+                                                    output_loading_info=True)
+    assert not info["missing_keys"] and not info["unexpected_keys"] and not info.get("mismatched_keys")
+    assert 130e6 < sum(p.numel() for p in lm.parameters()) < 140e6
