@@ -339,6 +339,15 @@ def _count_table(rows: Sequence[dict[str, Any]], key_of: Any) -> dict[str, dict[
                 "think_ratio": think[k] / steps[k]} for k in sorted(steps)}
 
 
+def _episode_think_ratios(rows: Sequence[dict[str, Any]]) -> list[float]:
+    steps: Counter[str] = Counter()
+    think: Counter[str] = Counter()
+    for row in rows:
+        steps[row["episode_id"]] += 1
+        think[row["episode_id"]] += bool(row["think"])
+    return [think[e] / steps[e] for e in sorted(steps)]
+
+
 def audit(ds: Dataset) -> Audit:
     rows, episodes = ds.rows, ds.episodes
     views = annotations(ds)
@@ -374,6 +383,8 @@ def audit(ds: Dataset) -> Audit:
             "selected": selected, "selected_ratio": _rate(selected, steps),
             "target_ratio": ds.target_ratio,
             "triggers": dict(Counter(t for r in rows if r["think"] for t in r["think_triggers"]).most_common()),
+            # adaptive selection: how much an episode thinks follows its decisions, so this must spread
+            "episode_ratio": length_stats(_episode_think_ratios(rows)),
         },
         "drops": {
             "annotations": selected, "dropped": len(dropped), "rate": _rate(len(dropped), selected),

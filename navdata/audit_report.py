@@ -83,6 +83,9 @@ def _glance_rows(a: Audit) -> list[tuple[str, str, str]]:
         ("Steps", num(f["dataset"]["steps"]), f"{f['dataset']['episodes']} episodes, {f['dataset']['scenes']} scenes"),
         ("Think ratio", pct(f["think"]["ratio"]), f"target {pct(f['think']['target_ratio'], 0)}, "
                                                  f"{f['think']['think_steps']} CoT steps"),
+        ("Think ratio per episode", pct(f["think"]["episode_ratio"].get("median")),
+         f"median; 5-95 %: {pct(f['think']['episode_ratio'].get('p5'))} to "
+         f"{pct(f['think']['episode_ratio'].get('p95'))}"),
         ("Dropped by filters", pct(f["drops"]["rate"]), f"{f['drops']['dropped']} of {f['drops']['annotations']} "
                                                         "annotations"),
         ("Expert agreement", pct(f["agreement"]["all"]["rate"]), "decision = expert manoeuvre, all annotations"),

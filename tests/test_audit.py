@@ -161,6 +161,7 @@ def recompute(d: Path) -> dict[str, Any]:
                       "think_ratio": sum(r["think"] for r in rows if r["task"] == t) / n} for t, n in counts.items()},
         "goal_episodes": Counter(goals[e]["goal_category"] for e in episodes),
         "think_ratio": len(kept) / len(rows),
+        "episode_think_median": statistics.median(sum(r["think"] for r in e) / len(e) for e in episodes.values()),
         "drops": Counter((x["filter"], x["reason"]) for x in ledger),
         "shard_drops": Counter(r["cot_dropped_reason"] for r in rows if r["cot_dropped_reason"]),
         "cot_mean": statistics.fmean(len(r["cot"]) for r in kept),
@@ -184,6 +185,7 @@ def _check_figures(f: dict[str, Any], want: dict[str, Any]) -> None:
         assert got["think_ratio"] == pytest.approx(expected["think_ratio"])
     assert {k: v["episodes"] for k, v in f["counts"]["goal_categories"].items()} == dict(want["goal_episodes"])
     assert f["think"]["ratio"] == pytest.approx(want["think_ratio"])
+    assert f["think"]["episode_ratio"]["median"] == pytest.approx(want["episode_think_median"])
     assert {(x["filter"], x["reason"]): x["count"] for x in f["drops"]["by_reason"]} == dict(want["drops"])
     assert f["drops"]["shards_agree"] == (Counter(r for _, r in want["drops"].elements()) == want["shard_drops"])
     assert f["lengths"]["cot_chars"]["mean"] == pytest.approx(want["cot_mean"])
