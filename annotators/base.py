@@ -14,7 +14,9 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, ClassVar, Protocol
 
+from annotators.builtin import BUILTIN_ANNOTATORS
 from annotators.records import AnnotationRequest, AnnotationResponse, AnnotatorIdentity
+from sim.registry import Registry
 
 # A fractional budget is judged only once this many requests were answered, so one early failure cannot stop a build.
 MIN_REQUESTS_FOR_FRACTION = 20
@@ -61,36 +63,23 @@ class Annotator(Protocol):
     def annotate(self, requests: Sequence[AnnotationRequest]) -> list[AnnotationResponse]: ...
 
 
-_REGISTRY: dict[str, type] = {}
+ANNOTATORS: Registry[type] = Registry("annotator", BUILTIN_ANNOTATORS)
 
 
 def register_annotator(name: str) -> Callable[[type], type]:
-    def add(cls: type) -> type:
-        if name in _REGISTRY:
-            raise ValueError(f"annotator {name!r} registered twice")
-        _REGISTRY[name] = cls
-        return cls
-
-    return add
+    """Class decorator: make the annotator class available under `name` (in recipes: `annotator: NAME`)."""
+    return ANNOTATORS.register(name)
 
 
 def annotator_names() -> tuple[str, ...]:
-    _load_builtin_annotators()
-    return tuple(sorted(_REGISTRY))
+    return ANNOTATORS.names()
 
 
 def annotator_class(name: str) -> type:
-    _load_builtin_annotators()
-    return _REGISTRY[name]
+    return ANNOTATORS.get(name)
 
 
 def build_annotator(name: str, options: Any, workspace: Path | None = None) -> Annotator:
     """`workspace`: a directory inside the build's output where the annotator may keep state (its answer cache);
     None keeps nothing on disk."""
     return annotator_class(name)(options, workspace)
-
-
-def _load_builtin_annotators() -> None:
-    import annotators.openai_compat  # noqa: F401  (modules register their annotators)
-    import annotators.privileged  # noqa: F401
-    import annotators.transformers_local  # noqa: F401

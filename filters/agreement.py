@@ -7,8 +7,7 @@ one disagreement that a policy trained on the text would turn into a failed epis
 from __future__ import annotations
 
 from annotators.records import STOP
-from filters.base import Annotation, Filter, Measurement, NoOptions, register_filter
-from filters.rules import MISSING
+from filters.base import MISSING, Annotation, Filter, Measurement, NoOptions, register_filter
 
 
 @register_filter

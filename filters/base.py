@@ -11,6 +11,8 @@ from dataclasses import dataclass
 from typing import Any, ClassVar
 
 from annotators.records import AnnotationRequest, AnnotationResponse, ParsedResponse
+from filters.builtin import BUILTIN_FILTERS
+from sim.registry import Registry
 
 
 @dataclass(frozen=True)
@@ -65,30 +67,23 @@ class Filter(ABC):
         return Verdict(self.name, reason is None, reason, measured.score, measured.detail)
 
 
-_REGISTRY: dict[str, type[Filter]] = {}
+MISSING = -1.0  # score of a measurement whose input is absent (shared by every filter module)
+
+FILTERS: Registry[type[Filter]] = Registry("filter", BUILTIN_FILTERS)
 
 
 def register_filter(cls: type[Filter]) -> type[Filter]:
-    if cls.name in _REGISTRY:
-        raise ValueError(f"filter {cls.name!r} registered twice")
-    _REGISTRY[cls.name] = cls
-    return cls
+    """Class decorator: make the filter class available under its `name` (in recipes: `filters: [NAME]`)."""
+    return FILTERS.register(cls.name)(cls)
 
 
 def filter_names() -> tuple[str, ...]:
-    _load_builtin_filters()
-    return tuple(sorted(_REGISTRY))
+    return FILTERS.names()
 
 
 def filter_class(name: str) -> type[Filter]:
-    _load_builtin_filters()
-    return _REGISTRY[name]
+    return FILTERS.get(name)
 
 
 def build_filter(name: str, options: Any) -> Filter:
     return filter_class(name)(options)
-
-
-def _load_builtin_filters() -> None:
-    import filters.agreement  # noqa: F401  (modules register their filters)
-    import filters.rules  # noqa: F401

@@ -6,9 +6,8 @@ import re
 from dataclasses import dataclass
 
 from annotators.records import named_categories
-from filters.base import Annotation, Filter, Measurement, NoOptions, register_filter
+from filters.base import MISSING, Annotation, Filter, Measurement, NoOptions, register_filter
 
-MISSING = -1.0  # score of a measurement whose input is absent
 # Reasons the model-backed annotators give for a failed call (http_<status> for any HTTP error status).
 ANNOTATOR_FAILURES = ("timeout", "connection", "http_<status>", "malformed", "empty", "truncated")
 _FAILURE_CODE = re.compile(r"[a-z][a-z0-9_]{0,39}")

@@ -1,0 +1,7 @@
+"""The annotators that ship with navdata, by name and the module that registers each (imported on first use)."""
+
+BUILTIN_ANNOTATORS = {
+    "openai": "annotators.openai_compat",
+    "privileged": "annotators.privileged",
+    "transformers": "annotators.transformers_local",
+}
