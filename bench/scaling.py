@@ -5,15 +5,16 @@ a fresh process, and checks the three give the same content hash. Targets: 2 loc
 (on 2 cores); Ray within 15 % of local with the same worker count. The Ray cluster is started before the clock
 starts, as a `ray start` cluster would be; its start-up time is reported apart. Peak RSS per worker process
 (the largest any worker reported in its unit markers) is measured at SMALL and LARGE episodes: it must not grow
-with the dataset. Last, one worker builds a sample of the full-scale recipe, whose per-core rate gives the
-core-hours for all of its episodes.
+with the dataset. Last, one worker builds the first --full-scenes apartments of the full-scale recipe exactly as
+the full build runs them (the same units of `work.episodes_per_unit` episodes, every episode of each apartment,
+the same seeds); its per-core rate gives the core-hours for all of the recipe's episodes.
 
 Each run also reports the CPU time its units got (`cores_used` = unit CPU-seconds / wall seconds): on a machine
 others are using, 2 workers that get ~1 core between them cannot show a 2x speedup, and this tells that apart from
 a build that does not parallelise. The core-hours use steps per unit CPU-second, which such sharing barely moves.
 
     python bench/scaling.py [--recipe manifests/mini.yaml] [--episodes 32 96]
-                            [--full-recipe manifests/nav-adacot-2.9m.yaml] [--full-episodes 24]
+                            [--full-recipe manifests/nav-adacot-2.9m.yaml] [--full-scenes 1]
 
 Prints a table, then JSON on its last line. Figures from a shared machine are pessimistic and noisy.
 """
@@ -29,6 +30,7 @@ import tempfile
 from pathlib import Path
 
 REPO = Path(__file__).resolve().parent.parent
+CLUSTER_CORES = 64
 
 MEASURE = """
 import dataclasses, json, shutil, sys, tempfile, time
@@ -39,9 +41,12 @@ from navdata.plan import plan_units
 from navdata.recipe import load_recipe
 
 recipe_path, episodes, out, kind, workers = sys.argv[1:6]
-episodes, workers, out = int(episodes), int(workers), Path(out)
+workers, out = int(workers), Path(out)
 full = load_recipe(recipe_path)
-recipe = dataclasses.replace(full, limit_episodes=episodes)
+if episodes.startswith("scenes:"):  # the first N apartments of the plan, unit for unit as the full build has them
+    recipe = dataclasses.replace(full, scenes=dataclasses.replace(full.scenes, count=int(episodes[7:])))
+else:
+    recipe = dataclasses.replace(full, limit_episodes=int(episodes))
 ray_init_seconds = None
 if kind == "ray":
     import ray
@@ -73,7 +78,7 @@ print(json.dumps({
 """
 
 
-def measure(recipe: Path, episodes: int, kind: str, workers: int) -> dict:
+def measure(recipe: Path, episodes: int | str, kind: str, workers: int) -> dict:
     with tempfile.TemporaryDirectory(prefix="navdata-scaling-") as tmp:
         done = subprocess.run(
             [sys.executable, "-c", MEASURE, str(recipe), str(episodes), str(Path(tmp) / "out"), kind, str(workers)],
@@ -92,7 +97,7 @@ def main() -> None:
     parser.add_argument("--recipe", type=Path, default=REPO / "manifests" / "mini.yaml")
     parser.add_argument("--episodes", type=int, nargs=2, default=[32, 96], metavar=("SMALL", "LARGE"))
     parser.add_argument("--full-recipe", type=Path, default=REPO / "manifests" / "nav-adacot-2.9m.yaml")
-    parser.add_argument("--full-episodes", type=int, default=24)
+    parser.add_argument("--full-scenes", type=int, default=1, help="apartments of the full plan to build (default 1)")
     args = parser.parse_args()
     small, large = args.episodes
     load_before = os.getloadavg()[0]
@@ -100,7 +105,7 @@ def main() -> None:
     runs = {name: measure(args.recipe, large, kind, workers)
             for name, kind, workers in (("local_1", "local", 1), ("local_2", "local", 2), ("ray_2", "ray", 2))}
     small_runs = {name: measure(args.recipe, small, kind, 2) for name, kind in (("local_2", "local"), ("ray_2", "ray"))}
-    full = measure(args.full_recipe, args.full_episodes, "local", 1)
+    full = measure(args.full_recipe, f"scenes:{args.full_scenes}", "local", 1)
     load_after = os.getloadavg()[0]
 
     rate = {name: run["steps_per_s"] for name, run in runs.items()}
@@ -111,6 +116,9 @@ def main() -> None:
     steps_per_episode = full["steps"] / full["episodes"]
     full_steps = full["planned_episodes"] * steps_per_episode
     core_hours = full_steps / full["steps_per_cpu_s"] / 3600
+    assemble_rate = full["steps"] / full["assemble_seconds"]
+    # a 64-core Ray cluster: the units spread over every core, then the driver assembles the shards alone
+    cluster_hours = core_hours / CLUSTER_CORES + full_steps / assemble_rate / 3600
 
     print(f"{args.recipe.name}, {runs['local_1']['episodes']} episodes / {runs['local_1']['steps']} steps "
           f"(load average {load_before:.1f} before, {load_after:.1f} after, {os.cpu_count()} CPUs)")
@@ -127,7 +135,8 @@ def main() -> None:
           f"({full['steps_per_s']:.1f} steps/s wall, one worker), "
           f"{steps_per_episode:.1f} steps/episode x {full['planned_episodes']} episodes = {full_steps / 1e6:.2f}M "
           f"steps -> {core_hours:.0f} core-hours; assembly (serial, on the driver) "
-          f"{full['steps'] / full['assemble_seconds']:.0f} steps/s")
+          f"{assemble_rate:.0f} steps/s; on {CLUSTER_CORES} cores about {cluster_hours * 60:.0f} minutes, "
+          "assembly included")
     print(json.dumps({
         "recipe": args.recipe.name,
         "steps": runs["local_1"]["steps"],
@@ -149,7 +158,8 @@ def main() -> None:
             "planned_episodes": full["planned_episodes"],
             "estimated_steps": round(full_steps),
             "core_hours": round(core_hours, 1),
-            "assemble_steps_per_s": round(full["steps"] / full["assemble_seconds"], 1),
+            "assemble_steps_per_s": round(assemble_rate, 1),
+            f"wall_hours_{CLUSTER_CORES}_cores": round(cluster_hours, 2),
         },
         "load_average_1m": [round(load_before, 2), round(load_after, 2)],
         "cpus": os.cpu_count(),

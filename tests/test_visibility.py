@@ -1,0 +1,99 @@
+"""Cheap visibility keeps the facts' meaning, and the lean render path draws exactly what mujoco.Renderer draws."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from navdata.recipe import RecipeError, load_yaml, parse_recipe, recipe_to_dict
+from navdata.units import rollout_config
+from sim.rollout import RolloutConfig, Scene, make_specs, plan_goal_poses
+from sim.visibility import VisibilityConfig
+from sim.visibility_check import measure_agreement
+from sim.world import World
+
+FULL = VisibilityConfig("segmentation", None)
+
+
+def test_default_visibility_agrees_with_full_resolution_segmentation():
+    """The issue's bar on a small fixed set of frames (every task, two apartments); a far coarser grid misses it."""
+    coarse = VisibilityConfig("rays", 8)
+    default, too_coarse = measure_agreement([0, 1], 2, [VisibilityConfig(), coarse], RolloutConfig(explore_share=0.5))
+    assert default.frames >= 200
+    assert default.pair_rate >= 0.98 and default.goal_rate >= 0.99, default.as_dict()
+    assert too_coarse.pair_rate < 0.98  # the measure can tell a setting that loses the facts
+
+
+@pytest.fixture(scope="module")
+def scene_and_poses():
+    cfg = RolloutConfig(width=96, height=96)
+    scene = Scene.build(2, rollout=cfg)
+    poses = [pose for task in ("objectnav", "imagenav") for spec in make_specs(scene, task, 2, 0, cfg)
+             for pose in plan_goal_poses(scene, spec.start, spec.goal.instance_ids, cfg)]
+    yield scene, poses[::3]
+    scene.close()
+
+
+def test_frames_depth_and_labels_match_mujoco_renderer(scene_and_poses):
+    """View-frustum culling and the shared scene update change no byte of RGB, depth or full-resolution labels."""
+    import mujoco  # after sim: sim picks the headless GL backend before MuJoCo loads
+
+    scene, poses = scene_and_poses
+    with World(scene.layout, "habitat", 96, 96, FULL) as world:
+        reference = mujoco.Renderer(world.model, 96, 96)
+        try:
+            for pose in poses:
+                rgb, depth, labels = world.render(pose, depth=True)
+                reference.update_scene(world.data, camera="head")
+                assert np.array_equal(rgb, reference.render())
+                reference.enable_depth_rendering()
+                assert np.array_equal(depth, reference.render())
+                reference.disable_depth_rendering()
+                reference.enable_segmentation_rendering()
+                seg = reference.render()
+                reference.disable_segmentation_rendering()
+                geom = np.where(seg[..., 1] == int(mujoco.mjtObj.mjOBJ_GEOM), seg[..., 0], -1)
+                assert np.array_equal(labels, world._geom_label[geom])
+        finally:
+            reference.close()
+    assert len(poses) >= 10
+
+
+def test_rays_through_pixel_centres_see_what_segmentation_sees(scene_and_poses):
+    """A ray grid at the frame's own size labels (almost) every pixel as the rasteriser does: same geometry,
+    same row order, same camera axes."""
+    scene, poses = scene_and_poses
+    with World(scene.layout, "habitat", 96, 96, VisibilityConfig("rays", 96)) as world:
+        agree = []
+        for pose in poses:
+            _, _, rays = world.render(pose)
+            agree.append(np.mean(rays == world.label_image(FULL)))
+            assert rays.shape == (96, 96)
+    assert min(agree) > 0.97 and np.mean(agree) > 0.99
+
+
+def test_label_grid_keeps_the_aspect_and_never_exceeds_the_frame():
+    assert VisibilityConfig("segmentation", 96).grid(224, 224) == (96, 96)
+    assert VisibilityConfig("segmentation", 96).grid(320, 240) == (96, 72)
+    assert VisibilityConfig("segmentation", 96).grid(64, 64) == (64, 64)
+    assert FULL.grid(224, 160) == (224, 160)
+    with pytest.raises(ValueError, match="method"):
+        VisibilityConfig("lidar", 96)
+    with pytest.raises(ValueError, match="resolution"):
+        VisibilityConfig("rays", 4)
+
+
+def test_recipe_visibility_reaches_the_rollouts_and_the_manifest():
+    data = load_yaml("manifests/mini.yaml")
+    data["camera"]["visibility"] = {"method": "rays", "resolution": 48}
+    recipe = parse_recipe(data)
+    assert rollout_config(recipe).visibility == VisibilityConfig("rays", 48)
+    assert rollout_config(recipe).depth is False  # never stored, so never rendered
+    assert recipe_to_dict(recipe)["camera"]["visibility"] == {"method": "rays", "resolution": 48}  # the manifest's
+    data["camera"]["visibility"] = {"method": "segmentation", "resolution": None}
+    assert rollout_config(parse_recipe(data)).visibility == FULL  # full resolution stays selectable
+    data["camera"]["visibility"] = {"method": "lidar"}
+    with pytest.raises(RecipeError, match=r"^camera\.visibility\.method: unknown 'lidar'"):
+        parse_recipe(data)
+    assert parse_recipe(load_yaml("manifests/mini.yaml")).camera.visibility.config() == VisibilityConfig()
+
