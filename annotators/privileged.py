@@ -52,6 +52,13 @@ _BRANCH = ("This room has {n} exits, so I must pick the right one.", "There are 
            "With {n} doorways here, the choice of exit matters.")
 _DISTRACTOR = ("Another person is only {d:.1f} m away; I must not confuse them with the target.",
                "Someone who looks similar is {d:.1f} m away, so I keep my eyes on the right person.")
+_SEARCHED = ("I have already searched {rooms} without finding it.", "{Rooms}: already checked, no sign of it there.",
+             "I looked around {rooms} before and it was not there.")
+_HEAD_PRIOR = ("{A_what} is often found in {a_room}, so I head for the {room}.",
+               "The {room} is a likely place for {a_what}; I go there next.")
+_HEAD_NEAREST = ("The {room} is the nearest room I have not searched, so I check it next.",
+                 "Next I try the {room}, the closest room I have not looked in.")
+_LOOK_AROUND = ("First I look around where I am.", "I turn on the spot to see this whole room first.")
 _REASONS = {
     FORWARD: ("The way ahead is open, so I keep going straight.", "Moving forward brings me closer.",
               "The path continues straight ahead.", "Nothing blocks me, so I advance."),
@@ -79,6 +86,11 @@ def _describe(instance: VisibleInstance, here: str) -> str:
         return f"{who} {bearing_words(instance)}{where}"
     colour = f"{instance.color} " if instance.color else ""
     return f"{_article(colour + category_phrase(instance.category))} {bearing_words(instance)}{where}"
+
+
+def _rooms(room_ids: Sequence[str]) -> str:
+    """ "the kitchen and the bedroom" (each room type once)."""
+    return _join([f"the {name}" for name in dict.fromkeys(_room_name(r) for r in room_ids)])
 
 
 def _article(noun_phrase: str) -> str:
@@ -120,6 +132,26 @@ class PrivilegedAnnotator:
 
     def probe(self) -> None:
         """Always ready: it needs nothing but the request."""
+
+    @staticmethod
+    def _search_lines(request: AnnotationRequest, rng: random.Random) -> list[str]:
+        """What an exploring expert knew: rooms it ruled out and why it picked the next one."""
+        facts, lines = request.facts, []
+        if facts.goal_visible or not facts.search_reason:
+            return lines
+        if facts.rooms_ruled_out:
+            rooms = _rooms(facts.rooms_ruled_out)
+            lines.append(rng.choice(_SEARCHED).format(rooms=rooms, Rooms=rooms[0].upper() + rooms[1:]))
+        room, what = _room_name(facts.next_room), category_phrase(request.goal_category)
+        if room == _room_name(facts.room_id):
+            room = f"other {room}"
+        if facts.search_reason == "start":
+            lines.append(rng.choice(_LOOK_AROUND))
+        elif facts.next_room and facts.next_room != facts.room_id:
+            a_what = _article(what)
+            lines.append(rng.choice(_HEAD_PRIOR if facts.search_reason == "prior" else _HEAD_NEAREST).format(
+                room=room, a_room=_article(room), a_what=a_what, A_what=a_what[0].upper() + a_what[1:]))
+        return lines
 
     def annotate(self, requests: Sequence[AnnotationRequest]) -> list[AnnotationResponse]:
         return [AnnotationResponse(r.request_id, self._write(r)) for r in requests]
@@ -167,6 +199,7 @@ class PrivilegedAnnotator:
         else:
             lines = _TARGET_LOST if tracking else _GOAL_UNSEEN
             thoughts.append(rng.choice(lines) + " Goal: not visible.")
+        thoughts += self._search_lines(request, rng)
         thoughts.append(rng.choice(_REASONS[request.manoeuvre]))
         thoughts.append(f"Decision: {request.manoeuvre}.")
 
@@ -174,4 +207,6 @@ class PrivilegedAnnotator:
         goal_state = "the goal is in view" if facts.goal_visible else "the goal is not in view"
         visited = _plural(len(facts.rooms_visited), "room")
         summary = f"In the {room}: {seen}; {goal_state}; {visited} visited so far."
+        if facts.rooms_ruled_out and not facts.goal_visible:
+            summary = summary[:-1] + f"; searched without finding it: {_rooms(facts.rooms_ruled_out)}."
         return f"<think>{' '.join(thoughts)}</think><summary>{summary}</summary>"

@@ -193,3 +193,18 @@ def test_every_registered_filter_declares_its_reasons() -> None:
     assert {"format", "grounding", "goal_consistency", "expert_agreement"} <= set(filter_names())
     for name in filter_names():
         assert filter_class(name).reasons
+
+
+def test_privileged_reasoning_says_what_the_search_ruled_out_and_where_it_goes(chair_in_view: Annotation) -> None:
+    facts = dataclasses.replace(chair_in_view.request.facts, visible=(), goal_visible=False, room_id="room_0",
+                                rooms_ruled_out=("kitchen_0", "room_0"), next_room="bedroom_1", search_reason="prior")
+    request = dataclasses.replace(chair_in_view.request, facts=facts)
+    (response,) = build_annotator("privileged", PrivilegedOptions()).annotate([request])
+    parsed = parse_response(response.text)
+    assert "the kitchen and the room" in parsed.think.lower() and "the bedroom" in parsed.think
+    assert "searched without finding it: the kitchen and the room" in parsed.summary
+    assert _judge(Annotation(request, response, parsed), response.text) is None  # grounded, consistent, agreeing
+    shortest = dataclasses.replace(request, facts=dataclasses.replace(facts, rooms_ruled_out=(), next_room="",
+                                                                      search_reason=""))
+    (plain,) = build_annotator("privileged", PrivilegedOptions()).annotate([shortest])
+    assert "searched" not in plain.text and "head for" not in plain.text
