@@ -44,17 +44,22 @@ class VisibilityConfig:
         return max(1, round(width * scale)), max(1, round(height * scale))
 
 
-def segmentation_labels(pixels: np.ndarray, scene: mujoco.MjvScene, geom_label: np.ndarray) -> np.ndarray:
+def segmentation_labels(pixels: np.ndarray, scene: mujoco.MjvScene, geom_label: np.ndarray,
+                        drawn: np.ndarray | None = None) -> np.ndarray:
     """A segmentation pass's (rows, cols, 3) id colours, bottom row first, as a top-row-first label image.
 
     Id colour c encodes scene geom c - 1 (0 is the background); `geom_label` maps model geom ids to labels and
-    index -1 to the background label.
+    index -1 to the background label. `drawn`, the model geoms handed to the scene in id order, spares reading
+    every scene geom back when the scene holds exactly those.
     """
-    seg_label = np.full(scene.ngeom + 1, -1, dtype=np.int32)
-    geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
-    for g in scene.geoms[: scene.ngeom]:
-        if g.segid >= 0 and g.objtype == geom_type:
-            seg_label[g.segid + 1] = geom_label[g.objid]
+    if drawn is not None and scene.ngeom == len(drawn):
+        seg_label = np.concatenate([[-1], geom_label[drawn]]).astype(np.int32)
+    else:
+        seg_label = np.full(scene.ngeom + 1, -1, dtype=np.int32)
+        geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
+        for g in scene.geoms[: scene.ngeom]:
+            if g.segid >= 0 and g.objtype == geom_type:
+                seg_label[g.segid + 1] = geom_label[g.objid]
     ids = pixels[::-1].astype(np.int32)
     return seg_label[ids[..., 0] | (ids[..., 1] << 8) | (ids[..., 2] << 16)]
 

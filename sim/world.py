@@ -59,6 +59,7 @@ class World:
             body_label[self.model.body(f"person/{k}").id] = len(layout.instances) + k
         self._geom_label = np.append(body_label[self.model.geom_bodyid], -1)  # index -1 (background) -> -1
         self._ray_grids: dict[VisibilityConfig, RayGrid] = {}
+        self._drawn = np.arange(self.model.ngeom)  # model geoms in the scene of the last render
         self._centers = np.array([[i.x, i.y] for i in layout.instances] + [[0.0, 0.0]] * PERSON_SLOTS)
         self.park_everyone()
 
@@ -128,7 +129,9 @@ class World:
         # llvmpipe's cost is per geom drawn: hand the scene only geoms whose bounding sphere meets the view
         # frustum (about a third of an apartment's). Those outside add no pixel, so the frames are the same bytes.
         groups = self.model.geom_group.copy()
-        self.model.geom_group[~self._in_view()] = HIDDEN_GROUP
+        in_view = self._in_view()
+        self._drawn = np.flatnonzero(in_view)
+        self.model.geom_group[~in_view] = HIDDEN_GROUP
         try:
             mujoco.mjv_updateScene(self.model, self.data, self._option, None, self._camera,
                                    mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
@@ -163,7 +166,7 @@ class World:
             return self._ray_grids[visibility].labels(self.data, self._geom_label, RAY_CUTOFF)
         pixels = np.empty((rows, cols, 3), dtype=np.uint8)
         self._id_pass(mujoco.MjrRect(0, 0, cols, rows), self._context(), pixels, None)
-        return segmentation_labels(pixels, self._scene, self._geom_label)
+        return segmentation_labels(pixels, self._scene, self._geom_label, self._drawn)
 
     def _id_pass(self, rect: mujoco.MjrRect, con: mujoco.MjrContext, rgb: np.ndarray | None,
                  depth: np.ndarray | None) -> None:
