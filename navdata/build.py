@@ -23,6 +23,7 @@ from tqdm import tqdm
 from annotators import ErrorBudget, ErrorBudgetExceeded, build_annotator
 from annotators.records import AnnotatorIdentity
 from filters import filter_class
+from navdata.annotator_pool import AnnotatorPool
 from navdata.executors import Executor, UnitFailed, WorkersLost, make_executor
 from navdata.fsutil import (
     OutputRefused,
@@ -227,19 +228,20 @@ def _build(recipe: Recipe, out: Path, digest: str, workers: int, executor: Execu
     for marker in markers.values():
         bars.advance(marker)
     ran: list[dict[str, Any]] = []
+    pool_facts: dict[str, Any] = {}
     try:
         if pending:
-            with executor:
-                # a served annotator (a model in an actor pool) is probed where it runs, not here
-                served = executor.annotator_for(recipe.annotator, annotator_workspace(work_dir))
-                if served is None:
+            with executor, AnnotatorPool(recipe.annotator, annotator_workspace(work_dir), executor) as pool:
+                # a pooled annotator (a model in an actor pool) was probed where it runs, not here
+                if pool.annotator is None:
                     annotator.probe()  # an annotator that cannot work at all stops the build before any unit runs
-                jobs = [UnitJob(recipe, digest, u, work_dir, source, served) for u in pending]
+                jobs = [UnitJob(recipe, digest, u, work_dir, source, pool.annotator) for u in pending]
                 for marker in executor.map_unordered(run_unit, jobs):
                     markers[marker["unit"]["unit_id"]] = marker
                     bars.advance(marker)
                     ran.append(marker)
                     _check_error_budget(annotator.error_budget, ran)
+            pool_facts = pool.facts()
     except UnitFailed as failure:
         if failure.os_errno in DISK_ERRNOS:  # the disk, not the unit: one line, exit 1, resumable
             raise OSError(failure.os_errno, f"{failure.summary} (in unit {failure.item.unit.unit_id}; rerun the "
@@ -250,8 +252,8 @@ def _build(recipe: Recipe, out: Path, digest: str, workers: int, executor: Execu
                           "rerun the same command to resume") from None
     finally:
         bars.close()
-    manifest = assemble(out, recipe, digest, units, markers, executor.describe(), time.perf_counter() - started,
-                        annotator.identity)
+    manifest = assemble(out, recipe, digest, units, markers, executor.describe() | pool_facts,
+                        time.perf_counter() - started, annotator.identity)
     return BuildOutcome(manifest, len(pending), len(units) - len(pending))
 
 

@@ -9,9 +9,7 @@ failure apart:
 - application (the unit raised: a bug, a recipe the simulator rejects): never retried; the executor stops and
   raises `UnitFailed` once, with the unit's traceback.
 
-Annotators that declare a model (`model_resources(options)` on the annotator class, a Ray-style resource request
-such as `{"num_gpus": 1}`) are served by the Ray executor from an actor pool, so the model loads once per replica
-rather than once per unit; the other executors let each unit build its own annotator.
+Executors know nothing of what a unit does; a model-backed annotator's actor pool is `navdata.annotator_pool`.
 """
 
 from __future__ import annotations
@@ -26,17 +24,11 @@ import shutil
 import socket
 import tempfile
 import traceback
-import zlib
 from collections import Counter, deque
 from collections.abc import Callable, Iterator, Sequence
 from concurrent.futures import FIRST_COMPLETED, Future, ProcessPoolExecutor, wait
 from concurrent.futures.process import BrokenProcessPool
-from pathlib import Path
 from typing import Any, Protocol, TypeVar
-
-from annotators import Annotator, AnnotatorUnavailable, annotator_class, build_annotator
-from annotators.records import AnnotationRequest, AnnotationResponse, AnnotatorIdentity
-from navdata.recipe import ComponentSpec
 
 Item = TypeVar("Item")
 Result = TypeVar("Result")
@@ -72,10 +64,6 @@ class Executor(Protocol):
 
     def __exit__(self, *exc_info: object) -> None: ...
 
-    def annotator_for(self, spec: ComponentSpec, workspace: Path | None) -> Annotator | None:
-        """An annotator served by the executor to every unit (already probed), or None: each unit builds its own."""
-        ...
-
     def map_unordered(self, fn: Callable[[Item], Result], items: Sequence[Item]) -> Iterator[Result]: ...
 
     def describe(self) -> dict[str, Any]:
@@ -89,12 +77,6 @@ def error_summary(error: BaseException) -> str:
     return f"{type(error).__name__}: {lines[0]}" if lines else type(error).__name__
 
 
-def model_resources(spec: ComponentSpec) -> dict[str, float] | None:
-    """The resources one replica of the annotator's model needs, or None for an annotator without a model."""
-    declare = getattr(annotator_class(spec.name), "model_resources", None)
-    return None if declare is None else dict(declare(spec.options))
-
-
 class _InProcess:
     """What the executors on this machine share: no setup, no served annotator."""
 
@@ -104,9 +86,6 @@ class _InProcess:
         return self
 
     def __exit__(self, *exc_info: object) -> None:
-        return None
-
-    def annotator_for(self, spec: ComponentSpec, workspace: Path | None) -> Annotator | None:
         return None
 
     def describe(self) -> dict[str, Any]:
@@ -227,8 +206,6 @@ class RayExecutor:
         self.address = address or os.environ.get("RAY_ADDRESS") or None
         self._connected_here = False
         self._temp_dir: str | None = None
-        self._pool: list[Any] = []
-        self._pool_facts: dict[str, Any] | None = None
 
     def __enter__(self) -> RayExecutor:
         import ray
@@ -256,13 +233,6 @@ class RayExecutor:
     def __exit__(self, *exc_info: object) -> None:
         import ray
 
-        if self._pool:
-            with contextlib.suppress(Exception):
-                served = ray.get([replica.served_requests.remote() for replica in self._pool], timeout=30)
-                self._pool_facts = (self._pool_facts or {}) | {"requests_served": sum(served)}
-            for replica in self._pool:
-                ray.kill(replica)
-            self._pool = []
         if self._connected_here:
             ray.shutdown()
             self._connected_here = False
@@ -272,41 +242,6 @@ class RayExecutor:
         if self._temp_dir is not None:
             shutil.rmtree(self._temp_dir, ignore_errors=True)
             self._temp_dir = None
-
-    def annotator_for(self, spec: ComponentSpec, workspace: Path | None) -> Annotator | None:
-        """An actor pool for an annotator that declares a model: one replica per `num_gpus` GPUs in the cluster
-        when it asks for GPUs, else one replica; None (each unit builds its own) for the others."""
-        import ray
-        from ray.exceptions import RayError
-
-        resources = model_resources(spec)
-        if resources is None:
-            return None
-        gpus, cpus = float(resources.get("num_gpus", 0)), float(resources.get("num_cpus", 1))
-        cluster = ray.cluster_resources()
-        replicas = int(cluster.get("GPU", 0) // gpus) if gpus else 1
-        if replicas < 1:
-            raise ExecutorUnavailable(f"annotator {spec.name}: needs {gpus:g} GPU(s) per replica; "
-                                      f"the Ray cluster has {cluster.get('GPU', 0):g}")
-        if cpus * replicas >= cluster.get("CPU", 0):
-            raise ExecutorUnavailable(f"annotator {spec.name}: {replicas} replica(s) of {cpus:g} CPU(s) would leave "
-                                      f"none of the cluster's {cluster.get('CPU', 0):g} CPUs for rollouts")
-        server = ray.remote(_AnnotatorServer).options(
-            num_cpus=cpus, num_gpus=gpus, max_restarts=self.max_retries, max_task_retries=self.max_retries,
-            runtime_env={"env_vars": worker_env()},
-        )
-        self._pool = [server.remote(spec.name, spec.options, workspace) for _ in range(replicas)]
-        try:
-            ray.get([replica.probe.remote() for replica in self._pool])
-            identity = ray.get(self._pool[0].identity.remote())
-        except RayError as error:
-            cause = _innermost(error)
-            if isinstance(cause, AnnotatorUnavailable):
-                raise cause from None
-            raise ExecutorUnavailable(f"annotator {spec.name}: its model server did not start "
-                                      f"({error_summary(cause)})") from None
-        self._pool_facts = {"annotator": spec.name, "replicas": replicas, "num_cpus": cpus, "num_gpus": gpus}
-        return PooledAnnotator(self._pool, identity)
 
     def map_unordered(self, fn: Callable[[Item], Result], items: Sequence[Item]) -> Iterator[Result]:
         import ray
@@ -323,8 +258,8 @@ class RayExecutor:
                 try:
                     result = ray.get(ref)
                 except RayTaskError as error:
-                    cause = _innermost(error)
-                    if isinstance(cause, RayError):  # e.g. the annotator pool died under the unit
+                    cause = innermost_error(error)
+                    if isinstance(cause, RayError):  # e.g. an actor the unit called died under it
                         raise WorkersLost(item, error_summary(cause)) from None
                     raise UnitFailed(item, cause, _ANSI.sub("", str(error))) from None
                 except RayError as error:
@@ -337,8 +272,7 @@ class RayExecutor:
             _abandon(list(running))
 
     def describe(self) -> dict[str, Any]:
-        facts: dict[str, Any] = {"kind": "ray", "workers": self.workers, "address": self.address or "local"}
-        return facts | ({"annotator_pool": self._pool_facts} if self._pool_facts else {})
+        return {"kind": "ray", "workers": self.workers, "address": self.address or "local"}
 
 
 def _check_reachable(address: str) -> None:
@@ -352,7 +286,7 @@ def _check_reachable(address: str) -> None:
         raise ConnectionError(f"nothing answers at {address} ({error.strerror or error})") from None
 
 
-def _innermost(error: BaseException) -> BaseException:
+def innermost_error(error: BaseException) -> BaseException:
     """The exception a chain of Ray task errors (a unit calling an actor that raised) started from."""
     from ray.exceptions import RayTaskError
 
@@ -370,51 +304,6 @@ def _abandon(refs: list[Any]) -> None:
     for ref in refs:
         with contextlib.suppress(Exception):
             ray.get(ref, timeout=30)
-
-
-class _AnnotatorServer:
-    """One replica of a model-backed annotator inside a Ray actor: the model loads once and serves every unit."""
-
-    def __init__(self, name: str, options: Any, workspace: Path | None) -> None:
-        self.annotator = build_annotator(name, options, workspace)
-        self.served = 0
-
-    def probe(self) -> None:
-        self.annotator.probe()  # where the model runs: the driver may have no GPU at all
-
-    def identity(self) -> AnnotatorIdentity:
-        return self.annotator.identity
-
-    def annotate(self, requests: list[AnnotationRequest]) -> list[AnnotationResponse]:
-        responses = self.annotator.annotate(requests)
-        self.served += len(requests)
-        return responses
-
-    def served_requests(self) -> int:
-        return self.served
-
-
-class PooledAnnotator:
-    """Stands in for the annotator inside a unit: each batch goes to one replica of the pool.
-
-    The replica is chosen from the batch's first request id, so load spreads over the pool; which replica answers
-    never changes the answer, because annotators are deterministic given the request (and its seed).
-    """
-
-    def __init__(self, replicas: list[Any], identity: AnnotatorIdentity) -> None:
-        self.replicas, self._identity = replicas, identity
-
-    @property
-    def identity(self) -> AnnotatorIdentity:
-        return self._identity
-
-    def annotate(self, requests: Sequence[AnnotationRequest]) -> list[AnnotationResponse]:
-        import ray
-
-        if not requests:
-            return []
-        replica = self.replicas[zlib.crc32(requests[0].request_id.encode()) % len(self.replicas)]
-        return ray.get(replica.annotate.remote(list(requests)))
 
 
 def make_executor(workers: int | None = 1, kind: str = "local", address: str | None = None) -> Executor:

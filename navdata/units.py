@@ -90,7 +90,7 @@ class UnitJob:
     unit: WorkUnit
     work_dir: Path
     source: EpisodeSource = sim_episodes
-    annotator: Annotator | None = None  # served by the executor (a Ray actor pool); None: the unit builds its own
+    annotator: Annotator | None = None  # a pooled model (navdata.annotator_pool); None: the unit builds its own
 
 
 class _Stopwatch:

@@ -223,7 +223,7 @@ def test_an_annotator_declaring_a_gpu_model_is_served_by_an_actor_pool(
     assert manifest["content_hash"] == local["content_hash"]
     requests = manifest["stages"]["annotation"]["total"]
     assert requests > 0
-    assert executor.describe()["annotator_pool"] == {
+    assert manifest["timings"]["executor"]["annotator_pool"] == {
         "annotator": "privileged", "replicas": 1, "num_cpus": 1.0, "num_gpus": 1.0, "requests_served": requests,
     }
 
