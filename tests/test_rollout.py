@@ -39,8 +39,10 @@ from sim.rollout import RolloutConfig, rollout_episodes
 scene_seed, seed = int(sys.argv[1]), int(sys.argv[2])
 cfg = RolloutConfig(width=64, height=64, depth=True)
 out = {}
-for task, split in (("objectnav", None), ("ovon", None), ("imagenav", None), ("track", "dt")):
-    (ep,) = list(rollout_episodes(scene_seed, task, 1, seed=seed, rollout=cfg, task_split=split))
+explore = RolloutConfig(width=64, height=64, depth=True, explore_share=1.0)
+for task, split, rollout in (("objectnav", None, cfg), ("ovon", None, cfg), ("imagenav", None, cfg),
+                             ("track", "dt", cfg), ("objectnav-explore", None, explore)):
+    (ep,) = list(rollout_episodes(scene_seed, task.split("-")[0], 1, seed=seed, rollout=rollout, task_split=split))
     frames, whole = hashlib.sha256(), hashlib.sha256()
     whole.update(repr((ep.episode_id, ep.task_split, ep.instruction, ep.start, ep.geodesic_start, ep.goal.kind,
                        ep.goal.category, ep.goal.instance_ids, ep.goal.description, ep.goal.goal_pose)).encode())
@@ -72,7 +74,8 @@ def _hash_runs(*args: tuple[int, int]) -> list[dict]:
 
 def test_same_seed_gives_byte_identical_frames_and_episodes_in_two_processes() -> None:
     first, second, other = _hash_runs((SCENE_SEED, 0), (SCENE_SEED, 0), (SCENE_SEED, 1))
-    assert set(first) == {"objectnav", "ovon", "imagenav", "track"}
+    assert set(first) == {"objectnav", "ovon", "imagenav", "track", "objectnav-explore"}
+    assert first["objectnav-explore"]["episode"] != first["objectnav"]["episode"]
     for task in first:
         assert first[task]["steps"] >= 2
         assert first[task]["frames"] == second[task]["frames"], f"{task}: frames differ between processes"
