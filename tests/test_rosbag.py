@@ -139,10 +139,11 @@ def test_think_selection_uses_motion_triggers_and_annotations_are_real(ingested:
         "good": served["requests"]}
     assert {k for k in stages["think_selection"] if k.startswith("trigger_")} <= {
         "trigger_episode_start", "trigger_stop", "trigger_branch", "trigger_interval"}
+    assert stages["think_selection"]["fired_stop"] == stages["steps"]["episodes"]  # fired everywhere, rarely chosen
     rows = _rows(ingested)
     for steps in [[r for r in rows if r["episode_id"] == e] for e in {r["episode_id"] for r in rows}]:
         triggers = {i: r["think_triggers"] for i, r in enumerate(steps) if r["think"]}
-        assert "episode_start" in triggers[0] and "stop" in triggers[len(steps) - 1]
+        assert "episode_start" in triggers[0]  # the stop step rarely thinks (adaptive selection)
         branch = [i for i, t in triggers.items() if "branch" in t]
         assert len(branch) == 1 and steps[branch[0]]["expert_manoeuvre"] == "turn left"
         kept = [r for r in steps if r["think"]]
