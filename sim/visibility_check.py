@@ -33,6 +33,7 @@ class Agreement:
     pairs: int = 0  # (frame, instance) pairs above the threshold in the reference, the candidate or both
     pairs_agreeing: int = 0  # ... above it in both
     goal_agreeing: int = 0  # frames whose goal-visible flag is the same
+    instance_pairs: int = 0  # every (frame, instance or person slot) pair, visible or not
     seconds: float = 0.0  # CPU seconds spent in the candidate's visibility pass
 
     @property
@@ -40,11 +41,17 @@ class Agreement:
         return self.pairs_agreeing / self.pairs if self.pairs else 1.0
 
     @property
+    def instance_pair_rate(self) -> float:
+        """Agreement over every (frame, instance) pair: the looser reading of the bar."""
+        return 1 - (self.pairs - self.pairs_agreeing) / self.instance_pairs if self.instance_pairs else 1.0
+
+    @property
     def goal_rate(self) -> float:
         return self.goal_agreeing / self.frames if self.frames else 1.0
 
     def as_dict(self) -> dict[str, float]:
         return {"frames": self.frames, "pairs": self.pairs, "pair_agreement": round(self.pair_rate, 4),
+                "all_instance_pair_agreement": round(self.instance_pair_rate, 5),
                 "goal_agreement": round(self.goal_rate, 4), "ms_per_frame": round(1e3 * self.seconds / self.frames, 3)
                 if self.frames else 0.0}
 
@@ -104,6 +111,7 @@ def measure_agreement(scene_seeds: Iterable[int], episodes_per_task: int, candid
                         for result, labels in zip(results, measured, strict=True):
                             got = _above(probe, labels, threshold)
                             result.frames += 1
+                            result.instance_pairs += len(probe.labels)
                             result.pairs += len(ref.keys() | got.keys())
                             result.pairs_agreeing += len(ref.keys() & got.keys())
                             result.goal_agreeing += _goal_visible(ref, goal, task) == _goal_visible(got, goal, task)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import atexit
 import math
 
 import mujoco
@@ -17,6 +18,18 @@ from sim.visibility import RayGrid, VisibilityConfig, segmentation_labels
 MIN_VISIBLE_FRACTION = MIN_VIEW_FRACTION  # one threshold for "visible" everywhere: about 100 px at 224x224
 HIDDEN_GROUP = 5  # a geom group MjvOption does not draw by default
 RAY_CUTOFF = 50.0  # metres, the far clipping plane: rays see what the camera sees
+
+
+_GL_CONTEXT: list[mujoco.GLContext] = []  # the process's one GL context, made on first use
+
+
+def _shared_gl(width: int, height: int) -> mujoco.GLContext:
+    """One GL context for every World of a process (used from one thread): a fresh context costs a scene about
+    0.1 s of driver set-up and code generation on llvmpipe, a render context in a warm one a few ms."""
+    if not _GL_CONTEXT:
+        _GL_CONTEXT.append(mujoco.GLContext(width, height))
+        atexit.register(_GL_CONTEXT[0].free)  # while the GL bindings still exist (OSMesa's finaliser needs them)
+    return _GL_CONTEXT[0]
 
 
 class World:
@@ -64,22 +77,21 @@ class World:
         self.park_everyone()
 
     def _context(self) -> mujoco.MjrContext:
-        """The GL context and its MuJoCo render context, made on first use and current on return."""
+        """This world's MuJoCo render context, in the process's GL context made current, its framebuffer bound."""
         if self._mjr is None:
-            self._gl = mujoco.GLContext(self.width, self.height)
+            self._gl = _shared_gl(self.width, self.height)
             self._gl.make_current()
             self._mjr = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_150.value)
-            mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr)
             self._mjr.readDepthMap = mujoco.mjtDepthMap.mjDEPTH_ZEROFAR
         else:
             self._gl.make_current()
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr)  # worlds share the GL context
         return self._mjr
 
     def close(self) -> None:
         if self._mjr is not None:
             self._gl.make_current()
             self._mjr.free()
-            self._gl.free()
             self._mjr = self._gl = None
 
     def __enter__(self) -> World:
