@@ -324,14 +324,16 @@ def _segment_distance(points: np.ndarray, polyline: np.ndarray) -> np.ndarray:
     return np.linalg.norm(points[:, None, :] - nearest, axis=-1).min(axis=1)
 
 
-def test_nmpc_follows_every_tracking_label_within_ten_centimetres(rolled) -> None:
-    """The labels are motions the evaluator's controller (same limits) can drive: cross-track error < 0.10 m."""
+def test_nmpc_follows_every_label_within_ten_centimetres(rolled) -> None:
+    """The labels are motions the evaluator's controller (same limits: top speed track_speed when tracking, 0.8 m/s
+    for goals) can drive: its cross-track error from every label stays under 0.10 m."""
     from sim.nmpc import NMPCConfig, TrajectoryExecutor, UnicycleNMPC
 
     _, episodes = rolled
     worst = 0.0
-    for ep in episodes["track"]:
-        executor = TrajectoryExecutor(UnicycleNMPC(NMPCConfig(v_max=CFG.track_speed)))
+    for ep in _all(episodes):
+        v_max = CFG.track_speed if ep.task == "track" else 0.8
+        executor = TrajectoryExecutor(UnicycleNMPC(NMPCConfig(v_max=v_max)))
         for s in ep.steps[:-1]:
             driven = executor.execute(s.pose, s.trajectory, CFG.step_dt, CFG.step_dt)
             c, sn = math.cos(s.pose.yaw), math.sin(s.pose.yaw)
@@ -340,7 +342,7 @@ def test_nmpc_follows_every_tracking_label_within_ten_centimetres(rolled) -> Non
                                      s.pose.y + sn * label[:, 0] + c * label[:, 1]])
             error = _segment_distance(np.array([(p.x, p.y) for p in driven]), world)
             worst = max(worst, float(error.max()))
-    assert worst < 0.10, f"NMPC strays {worst:.3f} m from a tracking label"
+    assert worst < 0.10, f"NMPC strays {worst:.3f} m from a label"
 
 
 def test_tracking_labels_are_unicycle_motion_and_their_manoeuvres_agree(rolled) -> None:
