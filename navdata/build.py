@@ -7,11 +7,8 @@ an uninterrupted one. An output directory built from another recipe is refused u
 
 from __future__ import annotations
 
-import dataclasses
 import errno
-import importlib.metadata
 import json
-import subprocess
 import time
 from collections import Counter
 from dataclasses import dataclass
@@ -22,7 +19,6 @@ from tqdm import tqdm
 
 from annotators import ErrorBudget, ErrorBudgetExceeded, build_annotator
 from annotators.records import AnnotatorIdentity
-from filters import filter_class
 from navdata.annotator_pool import AnnotatorPool
 from navdata.executors import Executor, UnitFailed, WorkersLost, make_executor
 from navdata.fsutil import (
@@ -37,16 +33,14 @@ from navdata.fsutil import (
     write_text_atomic,
 )
 from navdata.manifest import (
-    FORMAT,
     LEDGER,
     MANIFEST,
-    content_hash,
-    dataset_facts,
+    build_manifest,
     file_entry,
-    selected_ratio,
+    summary_table,
 )
-from navdata.plan import WorkUnit, plan_units
-from navdata.recipe import Recipe, recipe_hash, recipe_to_dict
+from navdata.plan import WorkUnit
+from navdata.recipe import Recipe, recipe_hash
 from navdata.shards import (
     DATA_DIR,
     EPISODES_DIR,
@@ -56,15 +50,14 @@ from navdata.shards import (
     write_episode_file,
     write_step_shards,
 )
-from navdata.stages import Counters
 from navdata.units import (
+    SIM_ROLLOUTS,
     EpisodeSource,
     UnitJob,
     UnitPaths,
     annotator_workspace,
     read_marker,
     run_unit,
-    sim_episodes,
 )
 
 WORK_DIR = ".work"
@@ -73,7 +66,6 @@ SUBFOLDERS = (DATA_DIR, EPISODES_DIR, "ledger", WORK_DIR)
 # the answer cache's entries (`annotators.cache`): its writer knows nothing of the output's write log
 CACHE_ENTRIES = r"[0-9a-f]{2}/\.?[0-9a-f]{64}\.json(\.tmp-.+)?"
 DISK_ERRNOS = (errno.ENOSPC, errno.EDQUOT, errno.EROFS, errno.EACCES, errno.EPERM, errno.EIO)
-_REPO = Path(__file__).resolve().parent.parent
 
 
 class BuildRefused(Exception):
@@ -146,26 +138,6 @@ def _finished(out: Path, digest: str) -> dict[str, Any] | None:
     return manifest if on_disk <= set(listed) else None
 
 
-def package_provenance() -> dict[str, Any]:
-    try:
-        version = importlib.metadata.version("nav-adacot")
-    except importlib.metadata.PackageNotFoundError:
-        import tomllib
-
-        version = tomllib.loads((_REPO / "pyproject.toml").read_text())["project"]["version"]
-
-    def git(*args: str) -> str | None:
-        try:
-            done = subprocess.run(["git", "-C", str(_REPO), *args], capture_output=True, text=True, timeout=10)
-        except (OSError, subprocess.TimeoutExpired):
-            return None
-        return done.stdout.strip() if done.returncode == 0 else None
-
-    status = git("status", "--porcelain")
-    return {"package": "nav-adacot", "version": version, "git_commit": git("rev-parse", "HEAD"),
-            "git_dirty": None if status is None else bool(status)}
-
-
 class _Progress:
     """One bar per stage, advanced as units finish."""
 
@@ -198,7 +170,7 @@ def build(
     executor: Executor | None = None,
     overwrite: bool = False,
     progress: bool = True,
-    source: EpisodeSource = sim_episodes,
+    source: EpisodeSource = SIM_ROLLOUTS,
 ) -> BuildOutcome:
     """Build `recipe` into `out` on `executor` (default: `workers` local processes); rerunning resumes."""
     started = time.perf_counter()
@@ -216,7 +188,7 @@ def _build(recipe: Recipe, out: Path, digest: str, workers: int, executor: Execu
            source: EpisodeSource, started: float) -> BuildOutcome:
     work_dir = out / WORK_DIR
     claim_path(annotator_workspace(work_dir) / "cache", tree_pattern=CACHE_ENTRIES)
-    units = plan_units(recipe)
+    units = source.plan(recipe)
     # a unit whose annotator calls failed is redone on resume: its good answers come from the annotator's cache, so
     # only the failed requests are sent again
     markers = {u.unit_id: m for u in units if (m := read_marker(work_dir, u.unit_id, digest)) is not None
@@ -253,7 +225,7 @@ def _build(recipe: Recipe, out: Path, digest: str, workers: int, executor: Execu
     finally:
         bars.close()
     manifest = assemble(out, recipe, digest, units, markers, executor.describe() | pool_facts,
-                        time.perf_counter() - started, annotator.identity)
+                        time.perf_counter() - started, annotator.identity, source.manifest_sections())
     return BuildOutcome(manifest, len(pending), len(units) - len(pending))
 
 
@@ -282,22 +254,13 @@ def _check_error_budget(budget: ErrorBudget | None, ran: list[dict[str, Any]]) -
             f", past the error budget of {budget.describe()}; fix the annotator and rerun the same command to resume")
 
 
-def _sum_stages(markers: list[dict[str, Any]]) -> dict[str, dict[str, int]]:
-    totals: dict[str, Counters] = {}
-    for marker in markers:
-        for name, counters in marker["stages"].items():
-            totals.setdefault(name, Counters()).add(Counters.from_dict(counters))
-    return {name: c.as_dict() for name, c in totals.items()}
-
-
 def assemble(
     out: Path, recipe: Recipe, digest: str, units: list[WorkUnit], markers: dict[str, dict[str, Any]],
-    executor: dict[str, Any], build_seconds: float, annotator: AnnotatorIdentity,
+    executor: dict[str, Any], build_seconds: float, annotator: AnnotatorIdentity, sections: dict[str, Any],
 ) -> dict[str, Any]:
     """Write shards, episode files, ledger, card and manifest from the finished units, in plan order."""
     assemble_started = time.perf_counter()
     work_dir = out / WORK_DIR
-    ordered = [markers[u.unit_id] for u in units]
     step_files, episode_files = [], []
     for split in SPLITS:
         split_units = [u for u in units if u.split == split]
@@ -329,42 +292,9 @@ def assemble(
         "episodes": [file_entry(out, p) | {"split": p.name.split("-")[0]} for p in episode_files],
         "ledger": [file_entry(out, ledger) | {"lines": ledger_lines}],
     }
-    facts = dataset_facts(out, [e["path"] for e in files["data"]])
-    stages = _sum_stages(ordered)
-    selected = stages["think_selection"].get("selected", 0)
-    facts["selected_ratio"] = selected_ratio(selected, facts)
-    unit_seconds: Counter[str] = Counter()
-    for marker in ordered:
-        unit_seconds.update(marker["seconds"])
-    manifest = {
-        "format": FORMAT,
-        "name": recipe.name,
-        "recipe": recipe_to_dict(recipe),
-        "recipe_hash": digest,
-        "provenance": package_provenance(),
-        "seeds": {
-            "recipe": recipe.seed,
-            "scenes": recipe.scenes.seed,
-            "units": {u.unit_id: {"scene_seed": u.scene_seed, "rollout_seed": u.seed} for u in units},
-        },
-        "annotator": dataclasses.asdict(annotator),
-        "filters": [
-            {"name": f.name, "thresholds": recipe_to_dict(f.options), "reasons": list(filter_class(f.name).reasons)}
-            for f in recipe.filters
-        ],
-        "stages": stages,
-        "dataset": facts,
-        "files": files,
-        "content_hash": content_hash(files["data"] + files["episodes"]),
-        "timings": {
-            "workers": executor["workers"],
-            "executor": executor,
-            **_worker_memory(ordered),
-            "build_seconds": round(build_seconds + time.perf_counter() - assemble_started, 3),
-            "assemble_seconds": round(time.perf_counter() - assemble_started, 3),
-            "unit_seconds_by_stage": {k: round(v, 3) for k, v in sorted(unit_seconds.items())},
-        },
-    }
+    manifest = build_manifest(out, recipe, digest, units, [markers[u.unit_id] for u in units], files, executor,
+                              annotator, sections, build_seconds, assemble_started)
+    facts = manifest["dataset"]
     splits = list(facts["splits"])
     write_text_atomic(out / "README.md", dataset_card(recipe.name, splits, summary_table(manifest).splitlines()))
     write_json_atomic(out / MANIFEST, manifest)
@@ -373,45 +303,3 @@ def assemble(
     return manifest
 
 
-def _worker_memory(markers: list[dict[str, Any]]) -> dict[str, Any]:
-    """The largest peak RSS any worker process reported, and how many processes ran units."""
-    peaks: dict[str, float] = {}
-    for marker in markers:
-        worker = marker.get("worker")  # absent from markers written before units reported it
-        if worker:
-            key = f"{worker['host']}:{worker['pid']}"
-            peaks[key] = max(peaks.get(key, 0.0), worker["peak_rss_mib"])
-    return {"worker_peak_rss_mib": max(peaks.values(), default=None), "worker_processes": len(peaks)}
-
-
-def _human_bytes(n: float) -> str:
-    for unit in ("B", "KiB", "MiB", "GiB"):
-        if n < 1024 or unit == "GiB":
-            return f"{n:.1f} {unit}"
-        n /= 1024
-    return f"{n:.1f} GiB"
-
-
-def _workers_note(workers: int | None) -> str:
-    """None when nothing ran in this invocation (every unit was already done)."""
-    return f" ({workers} workers)" if workers else " (no units run)"
-
-
-def summary_table(manifest: dict[str, Any]) -> str:
-    data = manifest["dataset"]
-    files = manifest["files"]
-    size = sum(e["bytes"] for group in files.values() for e in group)
-    rows = [
-        ("steps", f"{data['steps']}"),
-        ("episodes", f"{data['episodes']}"),
-        ("splits", ", ".join(f"{s} {v['steps']} steps / {v['scenes']} scenes" for s, v in data["splits"].items())),
-        ("think selected", f"{data['selected_ratio']:.1%}"),
-        ("think ratio (kept CoT)", f"{data['think_ratio']:.1%} ({data['think_steps']} steps)"),
-        ("drops", ", ".join(f"{r} {n}" for r, n in data["drops"].items()) or "none"),
-        ("shards", f"{len(files['data'])} step + {len(files['episodes'])} episode files"),
-        ("size", _human_bytes(size)),
-        ("time", f"{manifest['timings']['build_seconds']:.1f} s" + _workers_note(manifest["timings"]["workers"])),
-        ("content hash", manifest["content_hash"][:16]),
-    ]
-    width = max(len(k) for k, _ in rows)
-    return "\n".join(f"| {k.ljust(width)} | {v} |" for k, v in rows)

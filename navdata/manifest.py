@@ -7,10 +7,14 @@ manifest is written and when it is verified.
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
+import importlib.metadata
 import json
 import math
 import re
+import subprocess
+import time
 from collections import Counter
 from collections.abc import Iterator
 from pathlib import Path
@@ -18,14 +22,19 @@ from typing import Any
 
 import pyarrow.parquet as pq
 
+from annotators.records import AnnotatorIdentity
+from filters import filter_class
 from navdata.fsutil import sha256_file
-from navdata.recipe import RecipeError, canonical_json, parse_recipe, recipe_hash, recipe_to_dict
+from navdata.plan import WorkUnit
+from navdata.recipe import Recipe, RecipeError, canonical_json, parse_recipe, recipe_hash, recipe_to_dict
 from navdata.records import THINK_OFF, THINK_ON
 from navdata.shards import DATA_DIR, EPISODES_DIR, SPLITS
+from navdata.stages import Counters
 
 MANIFEST = "manifest.json"
 LEDGER = "ledger/drops.jsonl"
 FORMAT = "nav-adacot-build/1"
+_REPO = Path(__file__).resolve().parent.parent
 _FACT_COLUMNS = ["episode_id", "step", "split", "scene_id", "task", "think", "cot_dropped_reason"]
 
 
@@ -97,6 +106,123 @@ def dataset_facts(out: Path, step_files: list[str]) -> dict[str, Any]:
             for s, c in splits.items() if c["steps"]
         },
     }
+
+
+def build_manifest(
+    out: Path, recipe: Recipe, digest: str, units: list[WorkUnit], markers: list[dict[str, Any]],
+    files: dict[str, list[dict[str, Any]]], executor: dict[str, Any], annotator: AnnotatorIdentity,
+    sections: dict[str, Any], build_seconds: float, assemble_started: float,
+) -> dict[str, Any]:
+    """The manifest of a build whose files are written: counts recomputed from them (as `verify` does), the stage
+    counters summed over the units in plan order, provenance, the source's own sections and timings."""
+    facts = dataset_facts(out, [e["path"] for e in files["data"]])
+    stages = _sum_stages(markers)
+    facts["selected_ratio"] = selected_ratio(stages["think_selection"].get("selected", 0), facts)
+    unit_seconds: Counter[str] = Counter()
+    for marker in markers:
+        unit_seconds.update(marker["seconds"])
+    seeds: dict[str, Any] = {"recipe": recipe.seed}
+    if recipe.scenes is not None:
+        seeds["scenes"] = recipe.scenes.seed
+    seeds["units"] = {u.unit_id: {"scene_seed": u.scene_seed, "rollout_seed": u.seed} for u in units}
+    return {
+        "format": FORMAT,
+        "name": recipe.name,
+        "recipe": recipe_to_dict(recipe),
+        "recipe_hash": digest,
+        "provenance": package_provenance(),
+        **sections,
+        "seeds": seeds,
+        "annotator": dataclasses.asdict(annotator),
+        "filters": [
+            {"name": f.name, "thresholds": recipe_to_dict(f.options), "reasons": list(filter_class(f.name).reasons)}
+            for f in recipe.filters
+        ],
+        "stages": stages,
+        "dataset": facts,
+        "files": files,
+        "content_hash": content_hash(files["data"] + files["episodes"]),
+        "timings": {
+            "workers": executor["workers"],
+            "executor": executor,
+            **_worker_memory(markers),
+            "build_seconds": round(build_seconds + time.perf_counter() - assemble_started, 3),
+            "assemble_seconds": round(time.perf_counter() - assemble_started, 3),
+            "unit_seconds_by_stage": {k: round(v, 3) for k, v in sorted(unit_seconds.items())},
+        },
+    }
+
+
+def package_provenance() -> dict[str, Any]:
+    try:
+        version = importlib.metadata.version("nav-adacot")
+    except importlib.metadata.PackageNotFoundError:
+        import tomllib
+
+        version = tomllib.loads((_REPO / "pyproject.toml").read_text())["project"]["version"]
+
+    def git(*args: str) -> str | None:
+        try:
+            done = subprocess.run(["git", "-C", str(_REPO), *args], capture_output=True, text=True, timeout=10)
+        except (OSError, subprocess.TimeoutExpired):
+            return None
+        return done.stdout.strip() if done.returncode == 0 else None
+
+    status = git("status", "--porcelain")
+    return {"package": "nav-adacot", "version": version, "git_commit": git("rev-parse", "HEAD"),
+            "git_dirty": None if status is None else bool(status)}
+
+
+def _sum_stages(markers: list[dict[str, Any]]) -> dict[str, dict[str, int]]:
+    totals: dict[str, Counters] = {}
+    for marker in markers:
+        for name, counters in marker["stages"].items():
+            totals.setdefault(name, Counters()).add(Counters.from_dict(counters))
+    return {name: c.as_dict() for name, c in totals.items()}
+
+
+def _worker_memory(markers: list[dict[str, Any]]) -> dict[str, Any]:
+    """The largest peak RSS any worker process reported, and how many processes ran units."""
+    peaks: dict[str, float] = {}
+    for marker in markers:
+        worker = marker.get("worker")  # absent from markers written before units reported it
+        if worker:
+            key = f"{worker['host']}:{worker['pid']}"
+            peaks[key] = max(peaks.get(key, 0.0), worker["peak_rss_mib"])
+    return {"worker_peak_rss_mib": max(peaks.values(), default=None), "worker_processes": len(peaks)}
+
+
+def _human_bytes(n: float) -> str:
+    for unit in ("B", "KiB", "MiB", "GiB"):
+        if n < 1024 or unit == "GiB":
+            return f"{n:.1f} {unit}"
+        n /= 1024
+    return f"{n:.1f} GiB"
+
+
+def _workers_note(workers: int | None) -> str:
+    """None when nothing ran in this invocation (every unit was already done)."""
+    return f" ({workers} workers)" if workers else " (no units run)"
+
+
+def summary_table(manifest: dict[str, Any]) -> str:
+    data = manifest["dataset"]
+    files = manifest["files"]
+    size = sum(e["bytes"] for group in files.values() for e in group)
+    rows = [
+        ("steps", f"{data['steps']}"),
+        ("episodes", f"{data['episodes']}"),
+        ("splits", ", ".join(f"{s} {v['steps']} steps / {v['scenes']} scenes" for s, v in data["splits"].items())),
+        ("think selected", f"{data['selected_ratio']:.1%}"),
+        ("think ratio (kept CoT)", f"{data['think_ratio']:.1%} ({data['think_steps']} steps)"),
+        ("drops", ", ".join(f"{r} {n}" for r, n in data["drops"].items()) or "none"),
+        ("shards", f"{len(files['data'])} step + {len(files['episodes'])} episode files"),
+        ("size", _human_bytes(size)),
+        ("time", f"{manifest['timings']['build_seconds']:.1f} s" + _workers_note(manifest["timings"]["workers"])),
+        ("content hash", manifest["content_hash"][:16]),
+    ]
+    width = max(len(k) for k, _ in rows)
+    return "\n".join(f"| {k.ljust(width)} | {v} |" for k, v in rows)
 
 
 def selected_ratio(selected: int, facts: dict[str, Any]) -> float:
@@ -233,7 +359,8 @@ def verify(out: Path, deep: bool = False) -> dict[str, Any]:
         raise VerifyError(f"{out / MANIFEST}: not valid JSON ({error.msg})") from None
     _check(manifest.get("format") == FORMAT, f"format: expected {FORMAT!r}")
     try:
-        recipe = parse_recipe(manifest["recipe"])
+        data = manifest["recipe"]
+        recipe = parse_recipe(data, simulated=isinstance(data, dict) and data.get("scenes") is not None)
     except RecipeError as error:
         raise VerifyError(f"recipe: {error}") from None
     _check_equal("recipe_hash", manifest["recipe_hash"], recipe_hash(recipe))

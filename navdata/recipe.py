@@ -184,13 +184,17 @@ class WorkSpec:
 
 @dataclass(frozen=True)
 class Recipe:
+    """A build: where episodes come from (`scenes`, `episodes_per_scene`, `tasks`: simulator rollouts) and how they
+    are labelled (think selection, annotator, filters, memory, shards). A recipe for given episodes (robot logs,
+    collected rollouts) has only the labelling half: its source section is absent (None)."""
+
     name: str
     seed: int
-    scenes: ScenesSpec
-    episodes_per_scene: int
-    tasks: dict[str, TaskSpec]
     annotator: ComponentSpec
     filters: tuple[ComponentSpec, ...]
+    scenes: ScenesSpec | None = None
+    episodes_per_scene: int | None = None
+    tasks: dict[str, TaskSpec] | None = None
     camera: CameraSpec = field(default_factory=CameraSpec)
     trajectory: TrajectorySpec = field(default_factory=TrajectorySpec)
     think: ThinkSpec = field(default_factory=ThinkSpec)
@@ -208,16 +212,27 @@ class Recipe:
             _check(name in EXPERTS, f"expert.{name}: unknown expert (known: {', '.join(EXPERTS)})")
             _check(math.isfinite(share) and share >= 0, f"expert.{name}: must be >= 0")
         _check(sum(self.expert.values()) > 0, "expert: the shares must add up to more than 0")
+        _check(self.limit_episodes is None or self.limit_episodes >= 1, "limit_episodes: must be >= 1")
+        given = [self.scenes is None, self.episodes_per_scene is None, self.tasks is None]
+        if all(given):
+            return  # the labelling half only: the episodes are given
+        for key, absent in zip(("scenes", "episodes_per_scene", "tasks"), given, strict=True):
+            _check(not absent, f"{key}: required")
+        assert self.scenes is not None and self.episodes_per_scene is not None and self.tasks is not None
         _check(1 <= self.episodes_per_scene <= MAX_EPISODES_PER_SCENE,
                f"episodes_per_scene: must be in [1, {MAX_EPISODES_PER_SCENE}]")
         _check(bool(self.tasks), "tasks: name at least one task")
-        _check(self.limit_episodes is None or self.limit_episodes >= 1, "limit_episodes: must be >= 1")
         episodes = self.scenes.count * self.episodes_per_scene
         _check(episodes <= MAX_EPISODES, f"episodes_per_scene: scenes.count x episodes_per_scene = {episodes} "
                f"episodes, over the limit of {MAX_EPISODES}")
         units = self.scenes.count * len(self.tasks) * math.ceil(self.episodes_per_scene / self.work.episodes_per_unit)
         _check(units <= MAX_UNITS, f"work.episodes_per_unit: the plan would have {units} work units, over the limit "
                f"of {MAX_UNITS}; raise episodes_per_unit")
+
+    @property
+    def simulated(self) -> bool:
+        """Whether the recipe plans simulator rollouts (else it labels given episodes)."""
+        return self.scenes is not None
 
     @property
     def explore_share(self) -> float:
@@ -317,11 +332,19 @@ def _component(value: Any, path: str, kind: str, names: tuple[str, ...], options
     return ComponentSpec(name, _to_dataclass(value.get("options"), options_of(name), _join(path, "options")))
 
 
-def parse_recipe(data: Any) -> Recipe:
-    """Validate plain data (as loaded from YAML or a manifest) into a Recipe; raises RecipeError."""
+def parse_recipe(data: Any, *, simulated: bool = True) -> Recipe:
+    """Validate plain data (as loaded from YAML or a manifest) into a Recipe; raises RecipeError. `simulated`: the
+    recipe must plan simulator rollouts (`scenes`, `episodes_per_scene`, `tasks`); else it must not (the labelling
+    half of a build from given episodes)."""
     if not isinstance(data, dict):
         raise RecipeError("recipe: must be a mapping")
-    data = dict(data)
+    data = {k: v for k, v in data.items() if simulated or k not in _SOURCE_KEYS or v is not None}
+    if not simulated:
+        for key in _SOURCE_KEYS:
+            if key in data:
+                raise RecipeError(f"{key}: not for a recipe that labels given episodes")
+    elif not any(key in data for key in _SOURCE_KEYS):
+        raise RecipeError("scenes: required")
     annotator = _component(data.pop("annotator", "privileged"), "annotator", "annotator", annotator_names(),
                            lambda n: annotator_class(n).Options)
     raw_filters = data.pop("filters", [])
@@ -340,13 +363,14 @@ def parse_recipe(data: Any) -> Recipe:
             if task not in TASKS:
                 raise RecipeError(f"tasks.{task}: unknown task (known: {', '.join(TASKS)})")
     recipe = _to_dataclass(data, Recipe, "", {"annotator": annotator, "filters": chosen})
-    for task, spec in recipe.tasks.items():
+    for task, spec in (recipe.tasks or {}).items():
         if spec.task_split is not None and spec.task_split not in TASK_SPLITS[task]:
             raise RecipeError(f"tasks.{task}.task_split: must be one of {', '.join(TASK_SPLITS[task])} or null")
     _check_rollout(recipe)
     return recipe
 
 
+_SOURCE_KEYS = ("scenes", "episodes_per_scene", "tasks")
 _ROLLOUT_SECTIONS = {"width": "camera", "height": "camera", "visible_fraction": "camera",
                      "step_spacing": "trajectory", "turn_step_deg": "trajectory", "horizon": "trajectory"}
 

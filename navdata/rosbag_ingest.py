@@ -24,7 +24,7 @@ import math
 import os
 import struct
 from collections import Counter
-from collections.abc import Iterator, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -42,12 +42,11 @@ from navdata.fsutil import (
     claim_path,
     remove_written,
     sha256_file,
-    write_json_atomic,
 )
 from navdata.manifest import MANIFEST
-from navdata.plan import WorkUnit
 from navdata.recipe import Recipe, RecipeError, parse_recipe
 from navdata.think import NO_SIM_FACTS
+from navdata.units import GivenEpisodes
 from sim.geometry import trajectory_labels, wrap
 from sim.records import Episode, GoalSpec, Pose, Step, StepFacts
 
@@ -276,8 +275,8 @@ def bag_digest(path: Path) -> str:
     return hashlib.sha256("\n".join(lines).encode()).hexdigest()
 
 
-def ingest_recipe(options: IngestOptions, bags: int) -> Recipe:
-    """The build recipe of an ingestion: one `scene` per bag, one episode each, all in train."""
+def ingest_recipe(options: IngestOptions) -> Recipe:
+    """The labelling half of a build recipe (the episodes are the bags', one each, all in train)."""
     if options.annotator in SIM_FACT_ANNOTATORS:
         raise IngestError(f"the {options.annotator} annotator writes its reasoning from simulator facts (rooms, "
                           "visible objects, goal visibility) that robot logs do not have; use a VLM annotator, "
@@ -291,9 +290,6 @@ def ingest_recipe(options: IngestOptions, bags: int) -> Recipe:
     data = {
         "name": options.name,
         "seed": options.seed,
-        "scenes": {"count": bags},
-        "episodes_per_scene": 1,
-        "tasks": {options.task: {"share": 1}},
         "annotator": {"name": options.annotator, "options": options.annotator_options},
         "filters": list(options.filters),
         "trajectory": {"step_spacing": options.step_spacing, "turn_step_deg": options.turn_step_deg,
@@ -305,19 +301,9 @@ def ingest_recipe(options: IngestOptions, bags: int) -> Recipe:
         "work": {"episodes_per_unit": 1},
     }
     try:
-        return parse_recipe(data)
+        return parse_recipe(data, simulated=False)
     except RecipeError as error:
         raise IngestError(f"{error}") from None
-
-
-class _BagEpisodes:
-    """The build's episode source: unit i is bag i."""
-
-    def __init__(self, episodes: list[Episode]) -> None:
-        self.episodes = episodes
-
-    def __call__(self, recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
-        yield self.episodes[unit.scene_index]
 
 
 def parse_option_pairs(pairs: Sequence[str]) -> dict[str, Any]:
@@ -387,7 +373,7 @@ def ingest(bags: Sequence[Path], out: Path, options: IngestOptions, *, overwrite
         raise IngestError(f"task {options.task!r}: must be one of {', '.join(INGEST_TASKS)}")
     if options.task == "imagenav" and options.goal_image is None:
         raise IngestError("imagenav needs --goal-image (the photo of the goal)")
-    recipe = ingest_recipe(options, len(bags))
+    recipe = ingest_recipe(options)
     goal_image = None
     if options.goal_image is not None:
         bgr = cv2.imread(str(options.goal_image), cv2.IMREAD_COLOR)
@@ -411,14 +397,14 @@ def ingest(bags: Sequence[Path], out: Path, options: IngestOptions, *, overwrite
             episodes.append(bag_episode(log, options, goal_image, digest))
             records.append({"path": str(path), "sha256": digest, "ros": log.ros, "image_type": log.image_type,
                             "episode_id": episodes[-1].episode_id, **dict(sorted(log.counts.items()))})
-        outcome = build(recipe, tmp, progress=progress, source=_BagEpisodes(episodes))
-        manifest = outcome.manifest | {"ingest": {
+        ingest_facts = {
             "bags": records, "image_topic": options.image_topic, "odom_topic": options.odom_topic,
             "options": {k: (str(v) if isinstance(v, Path) else v) for k, v in dataclasses.asdict(options).items()
                         if k not in ("annotator_options", "filters")},
             "think_triggers": "episode_start, stop and branch (turn decisions) from motion; interval fill",
-        }}
-        write_json_atomic(tmp / MANIFEST, manifest)
+        }
+        source = GivenEpisodes(episodes, sections={"ingest": ingest_facts}, description={"from": "ros bags"})
+        build(recipe, tmp, progress=progress, source=source)
         _publish(tmp, out)
         published = True
     finally:

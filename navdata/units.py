@@ -11,10 +11,11 @@ import os
 import resource
 import socket
 import time
-from collections.abc import Callable, Iterable, Iterator
+from collections import Counter
+from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, TypeVar
+from typing import TYPE_CHECKING, Any, Protocol, TypeVar
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -22,17 +23,29 @@ import pyarrow.parquet as pq
 from annotators import Annotator, build_annotator
 from filters import Annotation, Verdict, build_filter
 from navdata.fsutil import atomic_path, write_json_atomic, write_text_atomic
-from navdata.plan import WorkUnit
+from navdata.plan import WorkUnit, derive_seed, plan_units
 from navdata.recipe import Recipe
-from navdata.shards import EPISODE_SCHEMA, STEP_SCHEMA, episode_row, step_table
+from navdata.shards import EPISODE_SCHEMA, SPLITS, STEP_SCHEMA, episode_row, step_table
 from navdata.stages import Labeling, StepExpansion, ThinkSelection
 from sim.records import Episode
 
 if TYPE_CHECKING:  # sim.rollout loads MuJoCo, which must wait for sim.gl.configure
     from sim.rollout import RolloutConfig
 
-EpisodeSource = Callable[[Recipe, WorkUnit], Iterable[Episode]]
 T = TypeVar("T")
+
+
+class EpisodeSource(Protocol):
+    """Where a build's episodes come from: it plans the work units and yields each unit's episodes. The labelling
+    half of the pipeline (think selection, annotation, filters, memory, shards) is the same for every source."""
+
+    def plan(self, recipe: Recipe) -> list[WorkUnit]: ...
+
+    def episodes(self, recipe: Recipe, unit: WorkUnit) -> Iterable[Episode]: ...
+
+    def manifest_sections(self) -> dict[str, Any]:
+        """What the manifest records of the source (a `source` section, and any of its own)."""
+        ...
 
 
 def rollout_config(recipe: Recipe) -> RolloutConfig:
@@ -69,6 +82,68 @@ def sim_episodes(recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
     )
 
 
+class SimRollouts:
+    """Expert rollouts in the simulator, planned from the recipe's scenes and tasks."""
+
+    def plan(self, recipe: Recipe) -> list[WorkUnit]:
+        return plan_units(recipe)
+
+    def episodes(self, recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
+        return sim_episodes(recipe, unit)
+
+    def manifest_sections(self) -> dict[str, Any]:
+        return {"source": {"kind": "sim"}}
+
+
+class GivenEpisodes:
+    """Episodes recorded elsewhere (robot logs, rollouts collected in closed loop), labelled like any build. Units
+    are consecutive runs of episodes of one split and task, at most `work.episodes_per_unit` each, in the order given;
+    `sections` go into the manifest beside `source` (e.g. an ingestion's bag records)."""
+
+    def __init__(self, episodes: Sequence[Episode], sections: dict[str, Any] | None = None,
+                 description: dict[str, Any] | None = None) -> None:
+        if not episodes:
+            raise ValueError("no episodes given")
+        self._episodes = list(episodes)
+        self._sections = sections or {}
+        self._description = description or {}
+        self._by_unit: dict[str, list[Episode]] = {}
+
+    def plan(self, recipe: Recipe) -> list[WorkUnit]:
+        units: list[WorkUnit] = []
+        self._by_unit = {}
+        batch: list[Episode] = []
+
+        def close() -> None:
+            first = batch[0]
+            index = len(units)
+            unit = WorkUnit(unit_id=f"{first.split}-given{index:05d}-{first.task}", split=first.split,
+                            scene_index=index, scene_seed=0, task=first.task, task_split=first.task_split or None,
+                            count=len(batch), seed=derive_seed(recipe.seed, "given", index))
+            units.append(unit)
+            self._by_unit[unit.unit_id] = list(batch)
+            batch.clear()
+
+        for episode in self._episodes:
+            if batch and (len(batch) >= recipe.work.episodes_per_unit or (episode.split, episode.task) !=
+                          (batch[0].split, batch[0].task)):
+                close()
+            batch.append(episode)
+        close()
+        return sorted(units, key=lambda u: (SPLITS.index(u.split), u.scene_index))
+
+    def episodes(self, recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
+        yield from self._by_unit[unit.unit_id]
+
+    def manifest_sections(self) -> dict[str, Any]:
+        tasks = Counter(e.task for e in self._episodes)
+        return {"source": {"kind": "given", "episodes": len(self._episodes), "tasks": dict(sorted(tasks.items())),
+                           **self._description}, **self._sections}
+
+
+SIM_ROLLOUTS = SimRollouts()
+
+
 @dataclass(frozen=True)
 class UnitPaths:
     steps: Path
@@ -89,7 +164,7 @@ class UnitJob:
     recipe_hash: str
     unit: WorkUnit
     work_dir: Path
-    source: EpisodeSource = sim_episodes
+    source: EpisodeSource = SIM_ROLLOUTS
     annotator: Annotator | None = None  # a pooled model (navdata.annotator_pool); None: the unit builds its own
 
 
@@ -169,7 +244,7 @@ def run_unit(job: UnitJob) -> dict[str, Any]:
         on_drop=lambda annotation, verdict: drops.append(ledger_entry(annotation, verdict)),
     )
     clock = _Stopwatch()
-    stream: Iterable[Any] = clock.wrap("rollout", job.source(recipe, unit))
+    stream: Iterable[Any] = clock.wrap("rollout", job.source.episodes(recipe, unit))
     stream = clock.wrap("steps", steps.run(stream))
     stream = clock.wrap("think_selection", think.run(stream))
     stream = clock.wrap("labeling", labeling.run(stream))

@@ -352,15 +352,18 @@ def test_verify_deep_catches_a_crafted_row_that_plain_verify_passes(tmp_path: Pa
 
 def test_stale_error_files_go_once_every_unit_succeeds(tmp_path: Path) -> None:
     from navdata.build import BuildFailed
-    from navdata.units import sim_episodes
+    from navdata.units import SimRollouts
 
     failures = []
 
-    def fails_once(recipe, unit):
-        if not failures:
-            failures.append(unit.unit_id)
-            raise RuntimeError("a bug that is fixed by the next run")
-        yield from sim_episodes(recipe, unit)
+    class FailsOnce(SimRollouts):
+        def episodes(self, recipe, unit):
+            if not failures:
+                failures.append(unit.unit_id)
+                raise RuntimeError("a bug that is fixed by the next run")
+            return super().episodes(recipe, unit)
+
+    fails_once = FailsOnce()
 
     out = tmp_path / "out"
     with pytest.raises(BuildFailed, match="a bug that is fixed"):

@@ -34,7 +34,7 @@ from navdata.executors import Executor, ExecutorUnavailable, LocalProcessExecuto
 from navdata.manifest import verify
 from navdata.plan import WorkUnit
 from navdata.recipe import Recipe
-from navdata.units import sim_episodes
+from navdata.units import SimRollouts
 from sim.records import Episode
 
 # Ray workers cannot import this test module: send what it defines (the failing source) by value.
@@ -144,17 +144,17 @@ def test_local_worker_killed_mid_unit_is_retried_without_duplicates(reference: d
 
 
 @dataclass(frozen=True)
-class FailingSource:
+class FailingSource(SimRollouts):
     """The simulator, except that one unit raises (a bug): every attempt at that unit leaves a file behind."""
 
     unit_id: str
     attempts_dir: Path
 
-    def __call__(self, recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
+    def episodes(self, recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
         if unit.unit_id == self.unit_id:
             (self.attempts_dir / f"{os.getpid()}-{time.monotonic_ns()}").touch()
             raise ValueError(f"no apartment for scene {unit.scene_seed}\nsecond line of the message")
-        yield from sim_episodes(recipe, unit)
+        yield from super().episodes(recipe, unit)
 
 
 def _failing_source(tmp_path: Path) -> FailingSource:
