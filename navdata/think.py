@@ -99,6 +99,7 @@ class ThinkBudget:
         return int(min(steps, max(1 if self.target_ratio > 0 else 0, round(min(max(wanted, low), high)))))
 
     def spend(self, steps: int, decisions: int, selected: int) -> None:
+        """Book an episode's steps, decision steps and think steps."""
         self.steps += steps
         self.decisions += decisions
         self.selected += selected
