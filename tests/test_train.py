@@ -17,6 +17,7 @@ from test_build import tiny_recipe
 from videoqa_fixtures import write_llava_source
 
 from navdata.build import build
+from navdata.cli import main
 from trainers.config import HistoryConfig, load_config
 from trainers.data import NavDataset, Source, collate, decode_jpeg, dynamic_fps, format_memory
 from trainers.model import build_model, loss_terms
@@ -129,40 +130,43 @@ def test_tiny_trains_two_steps_then_resumes_to_four_like_four_uninterrupted(buil
     assert (tmp_path / "a/checkpoints/last/training_state.pt").is_file()
 
 
-def test_a_checkpoint_drives_navdata_eval_in_closed_loop(built: Path, tmp_path: Path) -> None:
+def test_a_checkpoint_drives_navdata_eval_in_closed_loop(built: Path, tmp_path: Path, capsys) -> None:
     run = tmp_path / "run"
-    proc = navdata("train", "--preset", "tiny", "--data", str(built), "--out", str(run), "--quiet")
-    assert proc.returncode == 0, proc.stderr
+    assert main(["train", "--preset", "tiny", "--data", str(built), "--out", str(run), "--quiet"]) == 0
     assert (run / "checkpoints/last/model.safetensors").is_file()
-    again = navdata("train", "--preset", "tiny", "--data", str(built), "--out", str(run), "--quiet")
-    assert again.returncode == 0 and "step=4" in again.stdout  # a rerun resumes: nothing left to do
+    capsys.readouterr()
+    assert main(["train", "--preset", "tiny", "--data", str(built), "--out", str(run), "--quiet"]) == 0
+    assert "step=4" in capsys.readouterr().out  # a rerun resumes: nothing left to do
     out = tmp_path / "r.json"
-    proc = navdata("eval", "--policy", "checkpoint", "--checkpoint", str(run / "checkpoints/last"), "--task",
-                   "track", "--episodes", "1", "--resolution", "64", "--quiet", "--out", str(out))
-    assert proc.returncode == 0, proc.stderr
+    assert main(["eval", "--policy", "checkpoint", "--checkpoint", str(run / "checkpoints/last"), "--task", "track",
+                 "--episodes", "1", "--resolution", "64", "--quiet", "--out", str(out)]) == 0
     record = json.loads(out.read_text())
     assert record["aggregate"]["episodes"] == 1 and record["policy"] == "checkpoint"
     assert record["policy_stats"]["checkpoint_step"] == 4
     assert record["policy_stats"].get("no_think_steps", 0) + record["policy_stats"].get("think_steps", 0) > 0
 
 
-def test_bad_config_data_or_output_is_one_line_and_exit_2(built: Path, tmp_path: Path) -> None:
+def _one_line_error(capsys) -> str:
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1, err
+    return err
+
+
+def test_bad_config_data_or_output_is_one_line_and_exit_2(built: Path, tmp_path: Path, capsys) -> None:
     bad = tmp_path / "bad.yaml"
     bad.write_text(yaml.safe_dump({"preset": "tiny", "model": {"hidden_sise": 8}}))
-    proc = navdata("train", str(bad), "--data", str(built), "--out", str(tmp_path / "r1"))
-    assert proc.returncode == 2 and "model.hidden_sise" in proc.stderr
-    assert len(proc.stderr.strip().splitlines()) == 1
-    proc = navdata("train", "--preset", "tiny", "--data", str(tmp_path), "--out", str(tmp_path / "r2"))
-    assert proc.returncode == 2 and len(proc.stderr.strip().splitlines()) == 1 and "no data/" in proc.stderr
-    assert not (tmp_path / "r2").exists()
+    assert main(["train", str(bad), "--data", str(built), "--out", str(tmp_path / "r1")]) == 2
+    assert "model.hidden_sise" in _one_line_error(capsys)
+    assert main(["train", "--preset", "tiny", "--data", str(tmp_path), "--out", str(tmp_path / "r2")]) == 2
+    assert "no data/" in _one_line_error(capsys) and not (tmp_path / "r2").exists()
     foreign = tmp_path / "foreign"
     foreign.mkdir()
     (foreign / "notes.txt").write_text("mine")
-    proc = navdata("train", "--preset", "tiny", "--data", str(built), "--out", str(foreign))
-    assert proc.returncode == 2 and "not written by navdata" in proc.stderr
+    assert main(["train", "--preset", "tiny", "--data", str(built), "--out", str(foreign)]) == 2
+    assert "not written by navdata" in _one_line_error(capsys)
     assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
-    proc = navdata("eval", "--policy", "checkpoint", "--task", "track", "--episodes", "1")
-    assert proc.returncode == 2 and "--checkpoint" in proc.stderr
+    assert main(["eval", "--policy", "checkpoint", "--task", "track", "--episodes", "1"]) == 2
+    assert "--checkpoint" in _one_line_error(capsys)
 
 
 def test_a_mix_with_video_qa_rows_trains(built: Path, tmp_path: Path) -> None:
@@ -215,3 +219,69 @@ def test_smol_lm_loads_offline_from_the_gguf_with_every_key(source: Source) -> N
                                                     output_loading_info=True)
     assert not info["missing_keys"] and not info["unexpected_keys"] and not info.get("mismatched_keys")
     assert 130e6 < sum(p.numel() for p in lm.parameters()) < 140e6
+
+
+class _ScriptedHead(torch.nn.Module):
+    """Wraps the LM head: the logits of its real output, plus a large bonus on the next token of a script, so the
+    policy's own decoding loop is driven down the thinking path."""
+
+    def __init__(self, real: torch.nn.Module, script: list[int]):
+        super().__init__()
+        self.real, self.script, self.calls = real, script, 0
+
+    def forward(self, hidden: torch.Tensor) -> torch.Tensor:
+        logits = self.real(hidden).clone()
+        logits[..., self.script[min(self.calls, len(self.script) - 1)]] += 1e4
+        self.calls += 1
+        return logits
+
+
+def test_the_policy_thinks_by_its_first_token_and_remembers_its_summary(built: Path, tmp_path: Path) -> None:
+    from sim.policy import EpisodeContext, Observation
+    from trainers.policy import CheckpointPolicy
+
+    train(tiny(max_steps=2), [built], tmp_path / "run", progress=False)
+    policy = CheckpointPolicy(tmp_path / "run/checkpoints/last")
+    tok = policy.tokenizer
+    body = tok("<think>the sofa is ahead</think><summary>a sofa ahead</summary>", add_special_tokens=False)
+    script = [tok.convert_tokens_to_ids("<think_on>"), *body["input_ids"]]
+    policy.model.lm.set_output_embeddings(_ScriptedHead(policy.model.lm.get_output_embeddings(), script))
+    policy.reset(EpisodeContext("objectnav", "Find the sofa.", 0.5))
+    rng = np.random.default_rng(0)
+    frames = [Observation(k, 0.5 * k, rng.integers(0, 255, (64, 64, 3), dtype=np.uint8)) for k in range(3)]
+    action = policy.act(frames[:1], "Find the sofa.")
+    assert action.trajectory.shape == (8, 3) and np.isfinite(action.trajectory).all()
+    assert policy.memory == [(0, "a sofa ahead")]
+    assert policy.summary()["think_steps"] == 1 and policy.summary()["think_rate"] == 1.0
+    policy.model.lm.set_output_embeddings(policy.model.lm.get_output_embeddings().real)  # its own choice now
+    policy.act(frames, "Find the sofa.")
+    assert len(policy.features) == 3  # each frame encoded once
+    stats = policy.summary()
+    assert stats.get("think_steps", 0) + stats.get("no_think_steps", 0) == 2
+
+
+def test_large_trains_a_tiny_random_qwen2_vl_with_its_own_vision_tower(built: Path, source: Source,
+                                                                        tmp_path: Path) -> None:
+    from transformers import AutoModelForImageTextToText, Qwen2VLConfig, Qwen2VLForConditionalGeneration
+
+    from sim.policy import EpisodeContext, Observation
+    from trainers.policy import CheckpointPolicy
+
+    text = {"hidden_size": 64, "intermediate_size": 128, "num_hidden_layers": 2, "num_attention_heads": 4,
+            "num_key_value_heads": 2, "vocab_size": 300, "rope_scaling": {"type": "mrope", "mrope_section": [2, 3, 3]}}
+    vision = {"depth": 1, "embed_dim": 32, "hidden_size": 64, "num_heads": 2, "mlp_ratio": 2}
+    torch.manual_seed(0)
+    local = tmp_path / "qwen2vl"
+    Qwen2VLForConditionalGeneration(Qwen2VLConfig(text_config=text, vision_config=vision)).save_pretrained(local)
+    train_bpe(list(source.meta["instruction"]), 300).save_pretrained(str(local))
+    _, info = AutoModelForImageTextToText.from_pretrained(local, output_loading_info=True)
+    assert not info["missing_keys"] and not info["unexpected_keys"]
+    cfg = load_config(preset="large", overrides={
+        "model": {"lm_path": str(local), "image_size": 56, "max_length": 256}, "batch_size": 2, "max_steps": 2,
+        "save_every": 2, "log_every": 1, "warmup_steps": 1, "num_workers": 0})
+    figures = train(cfg, [built], tmp_path / "run", progress=False)
+    assert figures["step"] == 2 and np.isfinite(figures["loss"])
+    policy = CheckpointPolicy(tmp_path / "run/checkpoints/last")  # every key matched, or it raises
+    policy.reset(EpisodeContext("objectnav", "Find the sofa.", 0.5))
+    frame = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
+    assert policy.act([Observation(0, 0.0, frame)], "Find the sofa.").trajectory.shape == (8, 3)

@@ -156,6 +156,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         (m.lm != "local" or m.lm_path, "model.lm_path is required for a local LM (preset large)"),
         (not m.cache_features or m.freeze_vision, "model.cache_features needs model.freeze_vision"),
         (m.image_size >= 32, "model.image_size must be >= 32"),
+        (m.vision != "qwen2vl" or m.image_size % 28 == 0, "model.image_size must be a multiple of 28 for qwen2vl"),
+        (m.vision != "qwen2vl" or m.lm == "local", "model.vision qwen2vl needs model.lm local (its own tower)"),
         (m.hidden_size % m.num_heads == 0, "model.hidden_size must be divisible by model.num_heads"),
         (m.max_length >= 64, "model.max_length must be >= 64"),
         (0.0 <= cfg.alpha <= 1.0, "alpha must be within 0..1"),

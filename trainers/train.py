@@ -14,7 +14,7 @@ import random
 import shutil
 import time
 from collections.abc import Iterator, Sequence
-from dataclasses import asdict
+from dataclasses import asdict, dataclass
 from pathlib import Path
 from typing import Any
 
@@ -170,10 +170,19 @@ def _seed_all(seed: int) -> None:
     torch.manual_seed(seed)
 
 
-def train(cfg: TrainConfig, data: Sequence[str | Path], run: str | Path, progress: bool = True) -> dict[str, Any]:
-    """Train (or resume) the run in `run` on the train split of `data`; returns the final step's figures."""
-    run = Path(run)
-    rank, world, device = _distributed()
+@dataclass
+class Prepared:
+    """What a run trains on: the model, its tokenizer, the dataset and the data's provenance."""
+
+    model: NavVLA
+    tokenizer: Any
+    dataset: NavDataset
+    provenance: list[dict]
+
+
+def prepare(cfg: TrainConfig, data: Sequence[str | Path], run: Path, rank: int = 0, world: int = 1,
+            progress: bool = True) -> Prepared:
+    """Sources, tokenizer (made once per run), the seeded model and, for frozen encoders, the feature cache."""
     main = rank == 0
     run.mkdir(parents=True, exist_ok=True)
     if cfg.torch_threads:
@@ -196,7 +205,24 @@ def train(cfg: TrainConfig, data: Sequence[str | Path], run: str | Path, progres
         _barrier(world)
         features = build_feature_cache(folder, sources, model.vision, cfg.model.image_size, 0, False)
     dataset = NavDataset(sources, cfg, tokenizer, feature_side(cfg.model), features)
+    return Prepared(model, tokenizer, dataset, provenance)
 
+
+def make_loader(cfg: TrainConfig, dataset: NavDataset, rank: int = 0, world: int = 1, start: int = 0) -> DataLoader:
+    """Batches in the resumable sampler's order, decoded in `num_workers` processes."""
+    sampler = ResumableSampler(len(dataset), cfg.seed, rank, world, start=start)
+    return DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
+                      collate_fn=collate, persistent_workers=cfg.num_workers > 0,
+                      prefetch_factor=4 if cfg.num_workers else None)
+
+
+def train(cfg: TrainConfig, data: Sequence[str | Path], run: str | Path, progress: bool = True) -> dict[str, Any]:
+    """Train (or resume) the run in `run` on the train split of `data`; returns the final step's figures."""
+    run = Path(run)
+    rank, world, device = _distributed()
+    main = rank == 0
+    prepared = prepare(cfg, data, run, rank, world, progress)
+    model, tokenizer, provenance = prepared.model, prepared.tokenizer, prepared.provenance
     params = [p for p in model.parameters() if p.requires_grad]
     optimizer = torch.optim.AdamW(params, lr=cfg.lr, weight_decay=cfg.weight_decay)
     scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lr_lambda(cfg))
@@ -212,10 +238,7 @@ def train(cfg: TrainConfig, data: Sequence[str | Path], run: str | Path, progres
     model.to(device)
     wrapped = model if world == 1 else torch.nn.parallel.DistributedDataParallel(model)
     per_step = cfg.batch_size * cfg.grad_accum
-    sampler = ResumableSampler(len(dataset), cfg.seed, rank, world, start=state["step"] * per_step)
-    loader = DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
-                        collate_fn=collate, persistent_workers=cfg.num_workers > 0,
-                        prefetch_factor=4 if cfg.num_workers else None)
+    loader = make_loader(cfg, prepared.dataset, rank, world, start=state["step"] * per_step)
     metrics_path = run / "metrics.jsonl"
     if main:  # a resumed run continues the log from its checkpoint
         kept = [line for line in (metrics_path.read_text().splitlines() if metrics_path.is_file() else [])

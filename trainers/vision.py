@@ -12,7 +12,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-STRIDE = 32
+STRIDES = {"tiny": 32, "efficientnet_lite0": 32, "qwen2vl": 28}  # pixels per feature-grid cell
 LITE0_CHANNELS = 320  # the last block's output, taken before the classifier head
 # (expand ratio, kernel, stride, output channels, repeats) per stage of EfficientNet-Lite0
 _LITE0_STAGES = ((1, 3, 1, 16, 1), (6, 3, 2, 24, 2), (6, 5, 2, 40, 2), (6, 3, 2, 80, 3), (6, 5, 1, 112, 3),
@@ -111,11 +111,50 @@ class TinyVision(nn.Module):
         return self.net(_normalise(frames))
 
 
-def build_vision(kind: str, pretrained: bool) -> tuple[nn.Module, int]:
+_CLIP_MEAN, _CLIP_STD = (0.48145466, 0.4578275, 0.40821073), (0.26862954, 0.26130258, 0.27577711)
+
+
+class Qwen2VLVision(nn.Module):
+    """A Qwen2-VL model's own vision tower (its weights stay registered under the LM, where they load from): frames
+    cut into 14 px patches as its image processor does (each frame twice, for the temporal patch), merged 2 x 2 by
+    the tower into LM-width tokens, returned as a grid (N, hidden, H / 28, W / 28)."""
+
+    def __init__(self, visual: nn.Module):
+        super().__init__()
+        object.__setattr__(self, "visual", visual)  # not a submodule: the LM owns and saves it
+        cfg = visual.config
+        self.patch, self.merge, self.temporal = cfg.patch_size, cfg.spatial_merge_size, cfg.temporal_patch_size
+
+    def requires_grad_(self, requires_grad: bool = True) -> Qwen2VLVision:
+        self.visual.requires_grad_(requires_grad)
+        return self
+
+    def train(self, mode: bool = True) -> Qwen2VLVision:
+        self.visual.train(mode)
+        return super().train(mode)
+
+    def forward(self, frames: torch.Tensor) -> torch.Tensor:
+        n, h, w, _ = frames.shape
+        mean = torch.tensor(_CLIP_MEAN, device=frames.device)[:, None, None]
+        std = torch.tensor(_CLIP_STD, device=frames.device)[:, None, None]
+        x = (frames.permute(0, 3, 1, 2).float() / 255.0 - mean) / std
+        p, m, t = self.patch, self.merge, self.temporal
+        gh, gw = h // p, w // p
+        x = x[:, None].expand(n, t, 3, h, w).reshape(n, t, 3, gh // m, m, p, gw // m, m, p)
+        x = x.permute(0, 3, 6, 4, 7, 2, 1, 5, 8).reshape(n * gh * gw, 3 * t * p * p)
+        grid = torch.tensor([[1, gh, gw]] * n, device=frames.device)
+        tokens = self.visual(x, grid_thw=grid).pooler_output  # (n * gh * gw / m^2, hidden)
+        return tokens.view(n, gh // m, gw // m, -1).permute(0, 3, 1, 2)
+
+
+def build_vision(kind: str, pretrained: bool, lm: nn.Module | None = None) -> tuple[nn.Module, int]:
     """The encoder and its feature channels. `pretrained` loads the published weights (a checkpoint being
-    restored skips it: its own state dict follows)."""
+    restored skips it: its own state dict follows); `qwen2vl` is the vision tower of `lm`."""
     if kind == "tiny":
         return TinyVision(), 32
     if kind == "efficientnet_lite0":
         return (pretrained_lite0() if pretrained else EfficientNetLite0()), LITE0_CHANNELS
-    raise ValueError(f"model.vision {kind!r} has no standalone encoder")
+    visual = getattr(getattr(lm, "model", None), "visual", None)
+    if visual is None:
+        raise ValueError("model.vision qwen2vl needs a Qwen2-VL-kind model as model.lm_path")
+    return Qwen2VLVision(visual), lm.config.get_text_config().hidden_size
