@@ -56,7 +56,8 @@ def _table(rows: list[tuple[str, str]]) -> str:
 def run_eval(args: argparse.Namespace) -> int:
     from navdata.cli_train import policy_options
     from navdata.fsutil import write_json_atomic
-    from sim.evaluate import POLICIES, Evaluator, aggregate, result_records
+    from sim.evaluate import Evaluator, aggregate, result_records
+    from sim.policy import make_policy
     from sim.rollout import RolloutConfig
 
     if args.out:  # refuse a bad destination before the episodes are run, not after
@@ -67,7 +68,7 @@ def run_eval(args: argparse.Namespace) -> int:
             raise ValueError(f"--out {args.out}: output directory does not exist: {out.resolve().parent}")
     cfg = RolloutConfig(camera=args.camera, width=args.resolution, height=args.resolution)
     evaluator = Evaluator(cfg, _scene_config(args))  # validates the flags before any work starts
-    policy = POLICIES[args.policy](cfg, args.seed, **policy_options(args))
+    policy = make_policy(args.policy, cfg, args.seed, **policy_options(args))
     started = time.perf_counter()
     with tqdm(total=args.episodes, desc=f"eval {args.policy} on {args.task}", unit="ep",
               disable=args.quiet) as bar:
@@ -108,8 +109,8 @@ def build_parser() -> argparse.ArgumentParser:
     from navdata.cli_data import register as register_data_commands
     from navdata.cli_train import add_eval_flags, register_checkpoint_policy
     from navdata.cli_train import register as register_train_command
-    from sim.evaluate import POLICIES
     from sim.mjcf import CAMERA_PRESETS
+    from sim.policy import POLICIES
     from sim.records import TASK_SPLITS, TASKS
 
     parser = argparse.ArgumentParser(
@@ -131,7 +132,7 @@ def build_parser() -> argparse.ArgumentParser:
         description="Closed-loop evaluation: the policy sees egocentric frames and the instruction and answers "
         "with robot-frame waypoints and a stop flag; an NMPC tracks them in the simulator. Episodes come from "
         "evaluation apartments (scene seeds 900000+), 4 per apartment.")
-    ev.add_argument("--policy", choices=sorted(POLICIES), default="expert", help="built-in policy (default expert)")
+    ev.add_argument("--policy", choices=POLICIES.names(), default="expert", help="built-in policy (default expert)")
     ev.add_argument("--task", choices=TASKS, required=True, help="benchmark task")
     split_names = sorted({s for splits in TASK_SPLITS.values() for s in splits if s})
     ev.add_argument("--split", choices=split_names, default=None,

@@ -11,6 +11,7 @@ from pathlib import Path
 
 from navdata.cli_args import ANNOTATION_FAILED, int_within, positive_float, ratio
 from navdata.cli_args import fail as _fail
+from navdata.recipe import ThinkSpec, TrajectorySpec
 
 
 def run_mix(args: argparse.Namespace) -> int:
@@ -91,12 +92,15 @@ def register(subparsers: argparse._SubParsersAction) -> None:
                                "expert_agreement)")
     ingest_parser.add_argument("--name", default="rosbag-ingest", help="dataset name")
     ingest_parser.add_argument("--seed", type=int_within(0), default=0)
-    ingest_parser.add_argument("--step-spacing", type=positive_float, default=0.25, metavar="M",
-                               help="metres driven between steps (default 0.25)")
-    ingest_parser.add_argument("--turn-step-deg", type=positive_float, default=30.0, metavar="DEG",
-                               help="degrees turned between steps (default 30)")
-    ingest_parser.add_argument("--horizon", type=int_within(1), default=8, help="waypoints per label")
-    ingest_parser.add_argument("--target-ratio", type=ratio, default=0.16, help="share of think steps")
+    spacing = TrajectorySpec  # the recipe's defaults: one place for them
+    ingest_parser.add_argument("--step-spacing", type=positive_float, default=spacing.step_spacing, metavar="M",
+                               help=f"metres driven between steps (default {spacing.step_spacing})")
+    ingest_parser.add_argument("--turn-step-deg", type=positive_float, default=spacing.turn_step_deg, metavar="DEG",
+                               help=f"degrees turned between steps (default {spacing.turn_step_deg:g})")
+    ingest_parser.add_argument("--horizon", type=int_within(1), default=spacing.horizon,
+                               help=f"waypoints per label (default {spacing.horizon})")
+    ingest_parser.add_argument("--target-ratio", type=ratio, default=ThinkSpec.target_ratio,
+                               help=f"share of think steps (default {ThinkSpec.target_ratio})")
     ingest_parser.add_argument("--max-side", type=int_within(16), default=640, help="shrink larger frames")
     ingest_parser.add_argument("--overwrite", action="store_true", help="replace an earlier ingestion in --out")
     ingest_parser.add_argument("--quiet", action="store_true", help="no progress bars")

@@ -20,11 +20,11 @@ import yaml
 
 from annotators import annotator_class, annotator_names
 from filters import filter_class, filter_names
+from sim.config import RolloutConfig, VisibilityConfig
 from sim.layout import SceneConfig
 from sim.mjcf import CAMERA_PRESETS as SIM_CAMERAS
 from sim.records import TASK_SPLITS, TASKS
-from sim.tasks import EXPERTS, VISIBLE_FRACTION
-from sim.visibility import VisibilityConfig
+from sim.tasks import EXPERTS
 
 THINK_TRIGGERS = (
     "episode_start",
@@ -97,10 +97,10 @@ class VisibilitySpec:
 
 @dataclass(frozen=True)
 class CameraSpec:
-    preset: str = "habitat"
-    width: int = 224
-    height: int = 224
-    visible_fraction: float = VISIBLE_FRACTION  # share of the frame an object needs to be named as visible
+    preset: str = RolloutConfig.camera
+    width: int = RolloutConfig.width
+    height: int = RolloutConfig.height
+    visible_fraction: float = RolloutConfig.visible_fraction  # share of the frame that makes an object visible
     visibility: VisibilitySpec = field(default_factory=VisibilitySpec)
 
     def __post_init__(self) -> None:  # the size bounds are the simulator's: see _check_rollout
@@ -109,9 +109,11 @@ class CameraSpec:
 
 @dataclass(frozen=True)
 class TrajectorySpec:
-    step_spacing: float = 0.25  # metres between steps
-    turn_step_deg: float = 30.0
-    horizon: int = 8  # waypoints per trajectory label (bounds: the simulator's, see _check_rollout)
+    """How steps are spaced and labelled; defaults and bounds are the simulator's (RolloutConfig, _check_rollout)."""
+
+    step_spacing: float = RolloutConfig.step_spacing  # metres between steps
+    turn_step_deg: float = RolloutConfig.turn_step_deg
+    horizon: int = RolloutConfig.horizon  # waypoints per trajectory label
 
 
 @dataclass(frozen=True)
@@ -378,9 +380,6 @@ _ROLLOUT_SECTIONS = {"width": "camera", "height": "camera", "visible_fraction": 
 def _check_rollout(recipe: Recipe) -> None:
     """The simulator's rollout settings judge the camera and trajectory sections (one set of bounds, the
     simulator's), so a bad value fails here, naming its key, and never inside a unit."""
-    import sim.gl  # noqa: F401 - headless GL chosen before sim.rollout loads MuJoCo
-    from sim.rollout import RolloutConfig
-
     camera, trajectory = recipe.camera, recipe.trajectory
     try:
         RolloutConfig(camera=camera.preset, width=camera.width, height=camera.height,

@@ -44,7 +44,7 @@ from navdata.fsutil import (
     sha256_file,
 )
 from navdata.manifest import MANIFEST
-from navdata.recipe import Recipe, RecipeError, parse_recipe
+from navdata.recipe import Recipe, RecipeError, ThinkSpec, TrajectorySpec, parse_recipe
 from navdata.think import NO_SIM_FACTS
 from navdata.units import GivenEpisodes
 from sim.geometry import trajectory_labels, wrap
@@ -82,10 +82,10 @@ class IngestOptions:
     filters: tuple[Any, ...] = DEFAULT_FILTERS
     name: str = "rosbag-ingest"
     seed: int = 0
-    step_spacing: float = 0.25
-    turn_step_deg: float = 30.0
-    horizon: int = 8
-    target_ratio: float = 0.16
+    step_spacing: float = TrajectorySpec.step_spacing
+    turn_step_deg: float = TrajectorySpec.turn_step_deg
+    horizon: int = TrajectorySpec.horizon
+    target_ratio: float = ThinkSpec.target_ratio
     max_side: int = 640  # frames larger than this are shrunk (longest side)
     max_pose_gap_s: float = 0.5  # a frame farther than this from any odometry message gets no pose
     jpeg_quality: int = 90

@@ -15,7 +15,7 @@ from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, TypeVar
+from typing import Any, Protocol, TypeVar
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -27,10 +27,8 @@ from navdata.plan import WorkUnit, derive_seed, plan_units
 from navdata.recipe import Recipe
 from navdata.shards import EPISODE_SCHEMA, SPLITS, STEP_SCHEMA, episode_row, step_table
 from navdata.stages import Labeling, StepExpansion, ThinkSelection
+from sim.config import RolloutConfig
 from sim.records import Episode
-
-if TYPE_CHECKING:  # sim.rollout loads MuJoCo, which must wait for sim.gl.configure
-    from sim.rollout import RolloutConfig
 
 T = TypeVar("T")
 
@@ -50,8 +48,6 @@ class EpisodeSource(Protocol):
 
 def rollout_config(recipe: Recipe) -> RolloutConfig:
     """What the recipe asks of each rollout; depth is never stored, so never rendered."""
-    from sim.rollout import RolloutConfig
-
     camera, trajectory = recipe.camera, recipe.trajectory
     return RolloutConfig(
         camera=camera.preset, width=camera.width, height=camera.height, depth=False,

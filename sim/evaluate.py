@@ -23,7 +23,6 @@ from sim.metrics import (
 )
 from sim.nmpc import NMPCConfig, TrajectoryExecutor, UnicycleNMPC
 from sim.planning import arc_lengths, resample
-from sim.policy import POLICIES as POLICIES  # re-exported: the registry with expert and random in it
 from sim.policy import Action, EpisodeContext, Observation, Policy, register_policy
 from sim.records import TASKS, Pose
 from sim.rollout import (

@@ -10,6 +10,8 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from sim.registry import Registry
+
 
 @dataclass
 class Observation:
@@ -43,18 +45,22 @@ class Policy(Protocol):
     def act(self, observations: Sequence[Observation], instruction: str) -> Action: ...
 
 
-# factory(rollout_config, seed, **options) -> Policy; the rollout config is sim.rollout.RolloutConfig
+# factory(rollout_config, seed, **options) -> Policy; the rollout config is sim.config.RolloutConfig
 PolicyFactory = Callable[..., Policy]
-POLICIES: dict[str, PolicyFactory] = {}
+# the simulator's own policies, by the module that registers them (imported on first lookup, not here)
+POLICIES: Registry[PolicyFactory] = Registry("policy", {"expert": "sim.evaluate", "random": "sim.evaluate",
+                                                        "explore": "sim.evaluate"})
 
 
 def register_policy(name: str, factory: PolicyFactory) -> None:
-    """Make `name` available to the evaluator and `navdata eval --policy`; re-registering replaces it."""
-    POLICIES[name] = factory
+    """Make `name` available to the evaluator and `navdata eval --policy`."""
+    POLICIES.add(name, factory)
 
 
 def make_policy(name: str, cfg: Any, seed: int, **options: Any) -> Policy:
     """Build a registered policy; an unknown name is a ValueError listing the known ones."""
-    if name not in POLICIES:
-        raise ValueError(f"unknown policy {name!r} (choose from {', '.join(sorted(POLICIES))})")
-    return POLICIES[name](cfg, seed, **options)
+    try:
+        factory = POLICIES.get(name)
+    except KeyError as error:
+        raise ValueError(error.args[0]) from None
+    return factory(cfg, seed, **options)

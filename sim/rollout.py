@@ -13,6 +13,7 @@ from dataclasses import dataclass, field
 
 import numpy as np
 
+from sim.config import RolloutConfig as RolloutConfig  # re-exported: where rollouts are, callers look
 from sim.explore import Explorer, SearchFacts
 from sim.geometry import to_robot_frame as to_robot_frame  # re-exported for the evaluator
 from sim.geometry import trajectory_labels, wrap
@@ -22,60 +23,11 @@ from sim.mjcf import CAMERA_PRESETS
 from sim.nmpc import NMPCConfig, unicycle_step
 from sim.planning import Field, NavGrid, arc_lengths, drive_poses, turn_towards
 from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepFacts
-from sim.tasks import FOLLOW_GAP, VISIBLE_FRACTION, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
-from sim.visibility import VisibilityConfig
+from sim.tasks import FOLLOW_GAP, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
 from sim.world import World
 
 MIN_FOLLOW_DISTANCE = 1.2  # metres; the tracking benchmark counts < 0.5 m as a collision, < 1 m as no success
 DOORWAY_DEPTH = 0.4  # how far either side of a doorway still counts as "in the doorway"
-
-
-@dataclass(frozen=True)
-class RolloutConfig:
-    """How experts move and what each step records. Bad values raise ValueError naming the field."""
-
-    camera: str = "habitat"
-    width: int = 224
-    height: int = 224
-    depth: bool = False
-    step_spacing: float = 0.25  # metres travelled per step (goal tasks)
-    turn_step_deg: float = 30.0  # largest turn per step
-    horizon: int = 8  # waypoints in each trajectory label
-    step_dt: float = 0.5  # seconds per step
-    max_steps: int = 500
-    max_track_steps: int = 300
-    track_speed: float = 1.2  # the tracking expert's top speed, m/s
-    visible_fraction: float = VISIBLE_FRACTION  # share of the frame that counts as visible (objects, goal, target)
-    visibility: VisibilityConfig = field(default_factory=VisibilityConfig)  # how those shares are measured
-    explore_share: float = 0.0  # goal tasks: the share of episodes the exploring expert demonstrates
-
-    def __post_init__(self) -> None:
-        if self.camera not in CAMERA_PRESETS:
-            raise ValueError(f"camera: unknown preset {self.camera!r} (choose from {', '.join(CAMERA_PRESETS)})")
-        for name in ("width", "height"):
-            if not 16 <= getattr(self, name) <= 2048:
-                raise ValueError(f"{name}: must be within 16..2048, got {getattr(self, name)}")
-        if not 0.05 <= self.step_spacing <= 2.0:
-            raise ValueError(f"step_spacing: must be within 0.05..2.0 m, got {self.step_spacing}")
-        if not 1.0 <= self.turn_step_deg <= 180.0:
-            raise ValueError(f"turn_step_deg: must be within 1..180, got {self.turn_step_deg}")
-        if not 1 <= self.horizon <= 64:
-            raise ValueError(f"horizon: must be within 1..64, got {self.horizon}")
-        for name in ("step_dt", "track_speed"):
-            value = getattr(self, name)
-            if not (math.isfinite(value) and value > 0):
-                raise ValueError(f"{name}: must be a positive number, got {value}")
-        if not 0.0 <= self.explore_share <= 1.0:
-            raise ValueError(f"explore_share: must be within 0..1, got {self.explore_share}")
-        if not 0.0 < self.visible_fraction < MAX_VIEW_FRACTION:
-            raise ValueError(f"visible_fraction: must be within (0, {MAX_VIEW_FRACTION}), got {self.visible_fraction}")
-        for name in ("max_steps", "max_track_steps"):
-            if getattr(self, name) < 2:
-                raise ValueError(f"{name}: must be >= 2, got {getattr(self, name)}")
-
-    @property
-    def turn_step(self) -> float:
-        return math.radians(self.turn_step_deg)
 
 
 def scene_id(seed: int) -> str:

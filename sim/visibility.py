@@ -9,39 +9,21 @@ through the frame's pixel centres, whose label shares stand for the instances' p
   reference the cheap settings are checked against;
 - `rays`: `mj_multiRay` from the camera through a `resolution`-wide grid of pixel centres, no GL at all.
 
-`bench/visibility_agreement.py` measures both against full-resolution segmentation and prices them.
+`bench/visibility_agreement.py` measures both against full-resolution segmentation and prices them. Chosen by
+that measurement (2,087 frames of every task at 224 px, 1 % threshold): `segmentation` at 96 px agrees on 98.2 % of
+the (frame, instance) pairs above the threshold in either and on 99.7 % of goal-visible flags; 64 px falls to
+96.8 %. On llvmpipe a pass costs per triangle, hardly per pixel, so going lower saves little, while rays cost
+about 2 us each: a 32x32 grid already costs more than the 96 px pass and agrees on only 93 %.
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 
 import mujoco
 import numpy as np
 
-VISIBILITY_METHODS = ("segmentation", "rays")
-
-
-@dataclass(frozen=True)
-class VisibilityConfig:
-    """How visibility facts are measured. Bad values raise ValueError naming the field."""
-
-    method: str = "segmentation"
-    resolution: int | None = 96  # samples along the frame's longer side; None: the frame's own pixels
-
-    def __post_init__(self) -> None:
-        if self.method not in VISIBILITY_METHODS:
-            raise ValueError(f"method: unknown {self.method!r} (choose from {', '.join(VISIBILITY_METHODS)})")
-        if self.resolution is not None and not 8 <= self.resolution <= 2048:
-            raise ValueError(f"resolution: must be within 8..2048 or null, got {self.resolution}")
-
-    def grid(self, width: int, height: int) -> tuple[int, int]:
-        """(columns, rows) of the label image: the frame's aspect kept, never finer than the frame."""
-        if self.resolution is None or self.resolution >= max(width, height):
-            return width, height
-        scale = self.resolution / max(width, height)
-        return max(1, round(width * scale)), max(1, round(height * scale))
+from sim.config import VisibilityConfig as VisibilityConfig  # re-exported: the method's settings
 
 
 def segmentation_labels(pixels: np.ndarray, scene: mujoco.MjvScene, geom_label: np.ndarray,

@@ -227,3 +227,21 @@ def test_an_unreachable_annotator_is_one_line_and_leaves_no_dataset(bags: dict[s
     stderr = capsys.readouterr().err
     assert code == 2 and "annotator unavailable" in stderr and len(stderr.strip().splitlines()) == 1, stderr
     assert list(out.iterdir()) == []
+
+
+def test_ingestion_runs_where_mujoco_cannot_be_imported(bags: dict[str, Path], server: VLMServer,
+                                                         tmp_path: Path) -> None:
+    out = tmp_path / "out"
+    argv = ["ingest-rosbag", str(bags["ros2_rgb8"]), "--out", str(out), "--image-topic", "/camera/image",
+            "--odom-topic", "/odom", "--instruction", "Go.", "--annotator-option", f"base_url={server.url}",
+            "--annotator-option", "model=test-vlm", "--quiet"]
+    probe = ("import sys\n"
+             "sys.modules['mujoco'] = None  # any `import mujoco` now fails\n"
+             "from navdata.cli import main\n"
+             f"code = main({argv!r})\n"
+             "assert 'mujoco' not in sys.modules or sys.modules['mujoco'] is None\n"
+             "sys.exit(code)\n")
+    done = subprocess.run([sys.executable, "-c", probe], cwd=Path(__file__).resolve().parent.parent,
+                          capture_output=True, text=True, timeout=300)
+    assert done.returncode == 0, done.stderr
+    assert verify(out, deep=True)["dataset"]["episodes"] == 1
