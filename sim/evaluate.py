@@ -6,7 +6,7 @@ from __future__ import annotations
 import dataclasses
 import math
 from collections.abc import Callable, Sequence
-from dataclasses import asdict, dataclass
+from dataclasses import dataclass, field, fields
 
 import numpy as np
 
@@ -24,7 +24,7 @@ from sim.metrics import (
 from sim.nmpc import NMPCConfig, TrajectoryExecutor, UnicycleNMPC
 from sim.planning import arc_lengths, resample
 from sim.policy import Action, EpisodeContext, Observation, Policy, register_policy
-from sim.records import TASKS, Pose
+from sim.records import TASKS, Pose, VisibleInstance
 from sim.rollout import (
     RolloutConfig,
     Scene,
@@ -186,6 +186,31 @@ def _on_grid(scene: Scene, pose: Pose) -> Pose:
 
 
 @dataclass
+class TraceStep:
+    """What happened at one closed-loop step: where the robot was, what it saw and knew, what the policy answered."""
+
+    index: int
+    timestamp: float
+    pose: Pose
+    rgb: np.ndarray
+    action: Action | None  # None on the step the episode ended before asking the policy
+    room_id: str  # "" outside every room (in a doorway)
+    goal_distance: float  # geodesic metres to the goal (tracking: straight-line metres to the target)
+    visible: tuple[VisibleInstance, ...]  # at the recipe's visibility threshold
+    goal_visible: bool
+
+
+@dataclass
+class EpisodeTrace:
+    """A closed-loop episode as data: enough to relabel it with the expert and build it into shards."""
+
+    scene_seed: int
+    spec: EpisodeSpec
+    goal_image: np.ndarray | None
+    steps: list[TraceStep]
+
+
+@dataclass
 class EpisodeResult:
     episode_id: str
     task: str
@@ -205,14 +230,19 @@ class EpisodeResult:
     reference_length: int | None = None
     target_collision: bool | None = None
     lost: bool | None = None
+    trace: EpisodeTrace | None = field(default=None, repr=False)  # with Evaluator(trace=True)
 
 
 class Evaluator:
     """Runs policies in closed loop. One Scene per apartment, one NMPC per evaluator (warm between steps)."""
 
-    def __init__(self, cfg: RolloutConfig | None = None, scene_cfg: SceneConfig | None = None):
+    def __init__(self, cfg: RolloutConfig | None = None, scene_cfg: SceneConfig | None = None,
+                 trace: bool = False):
+        """`trace`: keep each episode's steps (poses, frames, actions, privileged facts) in its result, for
+        collecting data from closed-loop runs; it costs a segmentation render per step."""
         self.cfg = cfg or RolloutConfig()
         self.scene_cfg = scene_cfg
+        self.trace = trace
         self._executors: dict[float, TrajectoryExecutor] = {}
 
     def _executor(self, v_max: float) -> TrajectoryExecutor:
@@ -262,11 +292,15 @@ class Evaluator:
         d0 = scene.grid.distance(metric, spec.start.x, spec.start.y)
         length, collisions, called_stop = 0.0, 0, False
         max_steps = min(cfg.max_steps, MAX_STEPS[spec.task])
+        recorder = _Recorder(scene, spec, goal_image, cfg) if self.trace else None
         for k in range(max_steps):
             state["step"] = k
-            rgb, _, _ = world.render(state["pose"], segmentation=False)
+            rgb, _, seg = world.render(state["pose"], segmentation=recorder is not None)
             observations.append(Observation(k, k * cfg.step_dt, rgb))
             action = policy.act(observations, spec.instruction)
+            if recorder is not None:
+                recorder.add(k, state["pose"], rgb, seg, action, scene.grid.distance(metric, state["pose"].x,
+                                                                                     state["pose"].y))
             if action.stop:
                 called_stop = True
                 break
@@ -278,7 +312,8 @@ class Evaluator:
         m: GoalMetrics = goal_metrics(called_stop, d0, d_end, length, SUCCESS_DISTANCE[spec.task])
         return EpisodeResult(spec.episode_id, spec.task, spec.task_split, scene.scene_id, spec.instruction,
                              len(observations), round(length, 4), collisions, m.success, m.spl, m.soft_spl,
-                             round(d0, 4), round(d_end, 4), called_stop)
+                             round(d0, 4), round(d_end, 4), called_stop,
+                             trace=recorder.trace if recorder is not None else None)
 
     def _run_tracking(self, scene: Scene, spec: EpisodeSpec, policy: Policy, state: dict) -> EpisodeResult:
         cfg, world = self.cfg, scene.world
@@ -291,6 +326,7 @@ class Evaluator:
         length, collisions = 0.0, 0
         last = min(reference, cap) - 1
         slot = len(scene.layout.instances)  # the target's label index in the segmentation
+        recorder = _Recorder(scene, spec, None, cfg) if self.trace else None
         for k in range(last + 1):
             state["step"] = k
             place_people(world, spec, k)
@@ -298,11 +334,14 @@ class Evaluator:
             rgb, _, seg = world.render(pose)
             frac = world.pixel_fractions(seg).get(slot, 0.0)
             observations.append(Observation(k, k * cfg.step_dt, rgb))
-            if not meter.update(math.hypot(target[k, 0] - pose.x, target[k, 1] - pose.y), frac):
-                break
-            if k == last:
+            gap = math.hypot(target[k, 0] - pose.x, target[k, 1] - pose.y)
+            if not meter.update(gap, frac) or k == last:
+                if recorder is not None:
+                    recorder.add(k, pose, rgb, seg, None, gap)
                 break
             action = policy.act(observations, spec.instruction)
+            if recorder is not None:
+                recorder.add(k, pose, rgb, seg, action, gap)
             state["pose"], moved, blocked = self._drive(scene, executor, pose, action)
             length += moved
             collisions += blocked
@@ -311,7 +350,8 @@ class Evaluator:
         return EpisodeResult(spec.episode_id, spec.task, spec.task_split, scene.scene_id, spec.instruction,
                              result.steps, round(length, 4), collisions, float(result.success),
                              following_steps=result.following_steps, reference_length=reference,
-                             target_collision=result.collision, lost=result.lost)
+                             target_collision=result.collision, lost=result.lost,
+                             trace=recorder.trace if recorder is not None else None)
 
     def run(self, policy: Policy, task: str, episodes: int, seed: int, task_split: str | None = None,
             scene_base: int = EVAL_SCENE_BASE, progress: Callable[[EpisodeResult], None] | None = None
@@ -351,4 +391,23 @@ def aggregate(results: Sequence[EpisodeResult]) -> dict:
 
 
 def result_records(results: Sequence[EpisodeResult]) -> list[dict]:
-    return [{k: v for k, v in asdict(r).items() if v is not None} for r in results]
+    """Per-episode figures as JSON-able records (a trace is data, not a figure: it is left out)."""
+    return [{f.name: getattr(r, f.name) for f in fields(r) if f.name != "trace" and getattr(r, f.name) is not None}
+            for r in results]
+
+
+class _Recorder:
+    """Builds an episode's trace step by step (the evaluator's `trace=True`)."""
+
+    def __init__(self, scene: Scene, spec: EpisodeSpec, goal_image: np.ndarray | None, cfg: RolloutConfig) -> None:
+        self.scene, self.cfg = scene, cfg
+        self.goal_ids = set(spec.goal.instance_ids)
+        self.trace = EpisodeTrace(scene.seed, spec, goal_image, [])
+
+    def add(self, k: int, pose: Pose, rgb: np.ndarray, seg: np.ndarray, action: Action | None,
+            goal_distance: float) -> None:
+        visible = self.scene.world.visible(pose, seg, self.cfg.visible_fraction)
+        room = self.scene.layout.room_at(pose.x, pose.y)
+        self.trace.steps.append(TraceStep(
+            k, k * self.cfg.step_dt, pose, rgb, action, room.room_id if room else "", round(float(goal_distance), 4),
+            visible, any(v.instance_id in self.goal_ids for v in visible)))
