@@ -20,8 +20,8 @@ trajectory: {step_spacing: 0.25, turn_step_deg: 30.0, horizon: 8}
 think:
   target_ratio: 0.16
   fill_to_target: true
-  triggers: [episode_start, stop, goal_first_visible, branch, new_room, revisit, doorway, target_occluded,
-             distractor_close]
+  triggers: [episode_start, stop, goal_first_visible, search_choice, branch, new_room, revisit, doorway,
+             target_occluded, distractor_close]
 annotator: {name: privileged}
 filters:
   - format

@@ -31,6 +31,7 @@ THINK_TRIGGERS = (
     "goal_first_visible",
     "new_room",
     "revisit",
+    "search_choice",
     "doorway",
     "branch",
     "target_occluded",

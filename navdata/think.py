@@ -1,12 +1,12 @@
 """Adaptive think selection: which steps of an episode get `<think_on>`.
 
-Think where a decision is made (the start, a branch, a new room, a doorway, the goal first seen, a revisit, the target
-lost or a look-alike close), rarely on straight runs, and rarely on the stop. The recipe's `target_ratio` holds over
-the build, not per episode: a `ThinkBudget` carries the surplus or shortfall from one episode to the next (one budget
-per work unit, so the choice does not depend on the number of workers), and each episode's share follows how many
-decisions it holds. Decision-rich episodes think more, straight ones less. Ties are broken by a seeded hash, so the
-selection is deterministic; with `fill_to_target` a shortfall is filled with the steps farthest from any selected step
-(trigger `interval`).
+Think where a decision is made (the start, a branch, a new room, a doorway, the goal first seen, a revisit, the next
+room a search picks, the target lost or a look-alike close), rarely on straight runs, and rarely on the stop. The
+recipe's `target_ratio` holds over the build, not per episode: a `ThinkBudget` carries the surplus or shortfall from
+one episode to the next (one budget per work unit, so the choice does not depend on the number of workers), and each
+episode's share follows how many decisions it holds. Decision-rich episodes think more, straight ones less. Ties are
+broken by a seeded hash, so the selection is deterministic; with `fill_to_target` a shortfall is filled with the steps
+farthest from any selected step (trigger `interval`).
 """
 
 from __future__ import annotations
@@ -44,6 +44,8 @@ def fired_triggers(steps: Sequence[Step], task: str, distractor_close_m: float) 
             "goal_first_visible": facts.goal_visible and not goal_seen,
             "new_room": room_changed and facts.room_id not in prev.rooms_visited,
             "revisit": room_changed and facts.room_id in prev.rooms_visited,
+            # the exploring expert picks the next room to search (why is in the facts)
+            "search_choice": bool(facts.next_room) and (prev is None or facts.next_room != prev.next_room),
             "doorway": facts.in_doorway and (prev is None or not prev.in_doorway),
             "branch": room_changed and facts.room_exits > 1,
             "target_occluded": tracking and prev is not None and prev.goal_visible and not facts.goal_visible,

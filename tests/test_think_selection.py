@@ -22,6 +22,17 @@ def test_key_moments_fire_where_they_happen() -> None:
     assert not any(fired[i] for i in (1, 5, 10, 13, 18))
 
 
+def test_the_search_picking_its_next_room_is_a_decision() -> None:
+    episode = make_episode(steps=20)
+    for i, step in enumerate(episode.steps):
+        room = "kitchen_0" if i < 11 else "bathroom_0" if i < 16 else ""  # then the goal is seen: no next room
+        step.facts = dataclasses.replace(step.facts, next_room=room, search_reason="prior" if room else "goal_seen")
+    fired = fired_triggers(episode.steps, "objectnav", 1.5)
+    assert [i for i, names in enumerate(fired) if "search_choice" in names] == [0, 11]
+    assert not any("search_choice" in names for names in fired_triggers(make_episode(steps=20).steps, "objectnav",
+                                                                         1.5))
+
+
 def test_tracking_triggers() -> None:
     episode = make_episode(task="track", steps=10)
     steps = episode.steps
