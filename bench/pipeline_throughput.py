@@ -34,7 +34,7 @@ from sim_throughput import camera_poses, render_fps
 from navdata.build import build
 from navdata.plan import plan_units
 from navdata.recipe import load_recipe
-from navdata.units import rollout_config, sim_episodes
+from navdata.execution.units import rollout_config, sim_episodes
 from sim.rollout import Scene
 
 recipe_path, scenes, frames, out = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4])

@@ -36,7 +36,7 @@ MEASURE = """
 import dataclasses, json, shutil, sys, tempfile, time
 from pathlib import Path
 from navdata.build import build
-from navdata.executors import RayExecutor, make_executor
+from navdata.execution.executors import RayExecutor, make_executor
 from navdata.plan import plan_units
 from navdata.recipe import load_recipe
 

@@ -19,8 +19,17 @@ from tqdm import tqdm
 
 from annotators import ErrorBudget, ErrorBudgetExceeded, build_annotator
 from annotators.records import AnnotatorIdentity
-from navdata.annotator_pool import AnnotatorPool
-from navdata.executors import Executor, UnitFailed, WorkersLost, make_executor
+from navdata.execution.annotator_pool import AnnotatorPool
+from navdata.execution.executors import Executor, UnitFailed, WorkersLost, make_executor
+from navdata.execution.units import (
+    SIM_ROLLOUTS,
+    EpisodeSource,
+    UnitJob,
+    UnitPaths,
+    annotator_workspace,
+    read_marker,
+    run_unit,
+)
 from navdata.fsutil import (
     OutputRefused,
     OwnedOutput,
@@ -49,15 +58,6 @@ from navdata.shards import (
     dataset_card,
     write_episode_file,
     write_step_shards,
-)
-from navdata.units import (
-    SIM_ROLLOUTS,
-    EpisodeSource,
-    UnitJob,
-    UnitPaths,
-    annotator_workspace,
-    read_marker,
-    run_unit,
 )
 
 WORK_DIR = ".work"

@@ -38,7 +38,7 @@ def run_mix(args: argparse.Namespace) -> int:
 def run_ingest(args: argparse.Namespace) -> int:
     from annotators import AnnotatorUnavailable, ErrorBudgetExceeded
     from navdata.manifest import summary_table
-    from navdata.rosbag_ingest import DEFAULT_FILTERS, IngestError, IngestOptions, ingest, parse_option_pairs
+    from navdata.sources.rosbag import DEFAULT_FILTERS, IngestError, IngestOptions, ingest, parse_option_pairs
 
     try:
         options = IngestOptions(

@@ -51,11 +51,12 @@ from navdata.manifest import (
     iter_rows,
     nav_row_problem,
 )
-from navdata.plan import derive_seed, largest_remainder
+from navdata.plan import largest_remainder
 from navdata.recipe import RecipeError, ShardSpec, canonical_json, load_yaml, parse_config, recipe_to_dict
 from navdata.records import THINK_OFF, THINK_ON
+from navdata.seeding import derive_seed
 from navdata.shards import DATA_DIR, SPLITS, shard_name, write_table
-from navdata.videoqa import QA_ADAPTERS, AnnotationFileError, QADrop, QASample, VideoSpec, media_hash
+from navdata.sources.videoqa import QA_ADAPTERS, AnnotationFileError, QADrop, QASample, VideoSpec, media_hash
 
 MIX_FORMAT = "nav-adacot-mix/1"
 MIX_LEDGER = "ledger/drops.jsonl"

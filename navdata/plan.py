@@ -2,20 +2,14 @@
 
 from __future__ import annotations
 
-import hashlib
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
 from navdata.recipe import Recipe
+from navdata.seeding import derive_seed
 from navdata.shards import SPLITS
 from sim.records import TASKS
-
-
-def derive_seed(*parts: object) -> int:
-    """A 31-bit seed from named parts, the same on every machine and Python version."""
-    text = "/".join(str(p) for p in parts)
-    return int.from_bytes(hashlib.sha256(text.encode()).digest()[:4], "big") & 0x7FFFFFFF
 
 
 @dataclass(frozen=True)

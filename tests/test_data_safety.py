@@ -352,7 +352,7 @@ def test_verify_deep_catches_a_crafted_row_that_plain_verify_passes(tmp_path: Pa
 
 def test_stale_error_files_go_once_every_unit_succeeds(tmp_path: Path) -> None:
     from navdata.build import BuildFailed
-    from navdata.units import SimRollouts
+    from navdata.execution.units import SimRollouts
 
     failures = []
 

@@ -30,11 +30,11 @@ from annotators.privileged import PrivilegedAnnotator
 from navdata import cli_build
 from navdata.build import BuildFailed, build
 from navdata.cli_args import USER_ERROR
-from navdata.executors import Executor, ExecutorUnavailable, LocalProcessExecutor, RayExecutor
+from navdata.execution.executors import Executor, ExecutorUnavailable, LocalProcessExecutor, RayExecutor
+from navdata.execution.units import SimRollouts
 from navdata.manifest import verify
 from navdata.plan import WorkUnit
 from navdata.recipe import Recipe
-from navdata.units import SimRollouts
 from sim.records import Episode
 
 # Ray workers cannot import this test module: send what it defines (the failing source) by value.

@@ -22,7 +22,7 @@ from vlm_server import VLMServer
 
 from navdata.cli import main
 from navdata.manifest import verify
-from navdata.rosbag_ingest import IngestError, IngestOptions, ingest
+from navdata.sources.rosbag import IngestError, IngestOptions, ingest
 from sim.records import Pose
 from sim.rollout import to_robot_frame
 

@@ -18,7 +18,7 @@ from videoqa_fixtures import (
     write_video_r1_source,
 )
 
-from navdata.videoqa import QA_ADAPTERS, QADrop, QASample, VideoSpec, grid_indices, sample_video
+from navdata.sources.videoqa import QA_ADAPTERS, QADrop, QASample, VideoSpec, grid_indices, sample_video
 
 
 def _decode(jpeg: bytes) -> np.ndarray:

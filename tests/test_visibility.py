@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from navdata.execution.units import rollout_config
 from navdata.recipe import RecipeError, load_yaml, parse_recipe, recipe_to_dict
-from navdata.units import rollout_config
 from sim.rollout import RolloutConfig, Scene, make_specs, plan_goal_poses
 from sim.visibility import VisibilityConfig
 from sim.visibility_check import measure_agreement

@@ -16,7 +16,14 @@ from typing import Any
 
 from annotators import Annotator, AnnotatorUnavailable, annotator_class, build_annotator
 from annotators.records import AnnotationRequest, AnnotationResponse, AnnotatorIdentity
-from navdata.executors import MAX_RETRIES, Executor, ExecutorUnavailable, error_summary, innermost_error, worker_env
+from navdata.execution.executors import (
+    MAX_RETRIES,
+    Executor,
+    ExecutorUnavailable,
+    error_summary,
+    innermost_error,
+    worker_env,
+)
 from navdata.recipe import ComponentSpec
 
 

@@ -9,7 +9,7 @@ failure apart:
 - application (the unit raised: a bug, a recipe the simulator rejects): never retried; the executor stops and
   raises `UnitFailed` once, with the unit's traceback.
 
-Executors know nothing of what a unit does; a model-backed annotator's actor pool is `navdata.annotator_pool`.
+Executors know nothing of what a unit does; a model-backed annotator's actor pool is `navdata.execution.annotator_pool`.
 """
 
 from __future__ import annotations

@@ -23,8 +23,9 @@ import pyarrow.parquet as pq
 from annotators import Annotator, build_annotator
 from filters import Annotation, Verdict, build_filter
 from navdata.fsutil import atomic_path, write_json_atomic, write_text_atomic
-from navdata.plan import WorkUnit, derive_seed, plan_units
+from navdata.plan import WorkUnit, plan_units
 from navdata.recipe import Recipe
+from navdata.seeding import derive_seed
 from navdata.shards import EPISODE_SCHEMA, SPLITS, STEP_SCHEMA, episode_row, step_table
 from navdata.stages import Labeling, StepExpansion, ThinkSelection
 from sim.config import RolloutConfig
@@ -161,7 +162,7 @@ class UnitJob:
     unit: WorkUnit
     work_dir: Path
     source: EpisodeSource = SIM_ROLLOUTS
-    annotator: Annotator | None = None  # a pooled model (navdata.annotator_pool); None: the unit builds its own
+    annotator: Annotator | None = None  # a pooled model (execution.annotator_pool); None: the unit builds its own
 
 
 class _Stopwatch:

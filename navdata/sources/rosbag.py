@@ -35,6 +35,7 @@ import yaml
 from rosbags.highlevel import AnyReader, AnyReaderError
 from rosbags.typesys import Stores, get_typestore
 
+from navdata.execution.units import GivenEpisodes
 from navdata.fsutil import (
     OutputRefused,
     OwnedOutput,
@@ -46,7 +47,6 @@ from navdata.fsutil import (
 from navdata.manifest import MANIFEST
 from navdata.recipe import Recipe, RecipeError, ThinkSpec, TrajectorySpec, parse_recipe
 from navdata.think import NO_SIM_FACTS
-from navdata.units import GivenEpisodes
 from sim.geometry import trajectory_labels, wrap
 from sim.records import Episode, GoalSpec, Pose, Step, StepFacts
 
