@@ -95,7 +95,7 @@ def run_eval(args: argparse.Namespace) -> int:
 
 
 def run_render_scene(args: argparse.Namespace) -> int:
-    from sim.topdown import render_scene_sheet
+    from sim.scene_sheet import render_scene_sheet
 
     summary = render_scene_sheet(args.seed, args.out, task=args.task, frames=args.frames,
                                  resolution=args.resolution, scene=_scene_config(args))

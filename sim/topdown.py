@@ -1,31 +1,23 @@
-"""Pictures of a scene: a top-down plan (rooms, labelled furniture, paths) and a sheet that sets an episode's
-egocentric frames beside it.
+"""A top-down plan of an apartment: rooms, labelled furniture, doorways, paths and poses.
 
-`draw_map` is pure drawing (numpy + OpenCV, no MuJoCo); `scene_sheet` lays a map out with frames from an
-Episode; `render_scene_sheet` is what `navdata render-scene` calls. Images are RGB uint8 throughout; the plan
-is drawn with +y pointing up (rows flipped), like an architect's plan.
+Pure drawing (numpy + OpenCV, no MuJoCo): the audit draws maps from scene seeds with it, and `sim.scene_sheet`
+sets an episode's egocentric frames beside one. Images are RGB uint8 throughout; the plan is drawn with +y
+pointing up (rows flipped), like an architect's plan.
 """
 
 from __future__ import annotations
 
 import math
-import os
-import tempfile
 from collections.abc import Sequence
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
 
 import cv2
 import numpy as np
 
 from sim.catalog import COLORS, ROOM_NAMES
-from sim.layout import Layout, Rect, Room, SceneConfig
-from sim.mjcf import CAMERA_PRESETS
+from sim.layout import Layout, Rect, Room
 from sim.planning import arc_lengths
-from sim.records import TASKS, Episode, Pose
-
-if TYPE_CHECKING:
-    from sim.rollout import Scene
+from sim.records import Pose
 
 RGB = tuple[int, int, int]
 
@@ -172,12 +164,12 @@ def _pts(points) -> np.ndarray:
     return np.round(np.asarray(points, dtype=np.float64) * SUB).astype(np.int32).reshape(-1, 1, 2)
 
 
-def _text_size(text: str, scale: float, thickness: int = 1, font: int = FONT) -> tuple[int, int, int]:
+def text_size(text: str, scale: float, thickness: int = 1, font: int = FONT) -> tuple[int, int, int]:
     (w, h), base = cv2.getTextSize(text, font, scale, thickness)
     return w, h, base
 
 
-def _put(img: np.ndarray, text: str, org: tuple[int, int], scale: float, rgb: RGB, thickness: int = 1,
+def put_text(img: np.ndarray, text: str, org: tuple[int, int], scale: float, rgb: RGB, thickness: int = 1,
          font: int = FONT, halo: RGB | None = None) -> None:
     """Anti-aliased text with its baseline at org; a halo (outline) keeps it legible over busy ground."""
     if halo is not None:
@@ -218,7 +210,7 @@ def _dashed(img: np.ndarray, points: np.ndarray, rgb: RGB, thickness: int, dash:
         start += period
 
 
-def _circle(img: np.ndarray, center: tuple[float, float], radius: float, rgb: RGB, thickness: int = -1) -> None:
+def circle(img: np.ndarray, center: tuple[float, float], radius: float, rgb: RGB, thickness: int = -1) -> None:
     cv2.circle(img, (_fx(center[0]), _fx(center[1])), _fx(radius), rgb, thickness, AA, SHIFT)
 
 
@@ -326,7 +318,7 @@ def _label_candidates(fp: tuple[int, int, int, int], w: int, h: int, fits_inside
 
 
 def _label_box_size(text: str, scale: float, thickness: int = 1) -> tuple[int, int]:
-    w, h, base = _text_size(text, scale, thickness)
+    w, h, base = text_size(text, scale, thickness)
     return w + 8, h + base + 5
 
 
@@ -358,9 +350,9 @@ def place_labels(layout: Layout, scale_px_per_m: float = 60, paths: Sequence = (
         px = _path_px(frame, path)
         _polyline(line_mask, px, 1, 11)
         for end in (px[0], px[-1]):
-            _circle(line_mask, end, 14, 1)
+            circle(line_mask, end, 14, 1)
     for point, badge in _badges(frame, poses, paths):
-        _circle(line_mask, badge, 12, 1)
+        circle(line_mask, badge, 12, 1)
         _polyline(line_mask, np.array([point, badge]), 1, 3)
     for person in people:
         px = _path_px(frame, person.xy)
@@ -381,7 +373,7 @@ def place_labels(layout: Layout, scale_px_per_m: float = 60, paths: Sequence = (
     names = room_names(layout)
     for room in layout.rooms:
         text = names[room.room_id]
-        w, h, base = _text_size(text, ROOM_SCALE, 2, FONT_BOLD)
+        w, h, base = text_size(text, ROOM_SCALE, 2, FONT_BOLD)
         w, h = w + 6, h + base + 6
         c0, r0, c1, r1 = frame.rect_px(room.rect)
         cx, cy = (c0 + c1) // 2, (r0 + r1) // 2
@@ -461,11 +453,11 @@ LEGEND_ROW = 26
 def _bottom_layout(width: int, frame: MapFrame, entries: list[str]) -> tuple[list[tuple[str, int, int]], int]:
     """Legend items as (key, x, row) flowing right of the scale bar, wrapping before the axes glyph."""
     left = frame.left
-    x = left + int(round(frame.scale)) + 8 + _text_size("1 m", LEGEND_SCALE)[0] + 26
+    x = left + int(round(frame.scale)) + 8 + text_size("1 m", LEGEND_SCALE)[0] + 26
     right = width - 56
     row, out = 0, []
     for key in entries:
-        w = 24 + _text_size(LEGEND_TEXT[key], LEGEND_SCALE)[0]
+        w = 24 + text_size(LEGEND_TEXT[key], LEGEND_SCALE)[0]
         if x + w > right and x > left:
             x, row = left, row + 1
         out.append((key, x, row))
@@ -602,8 +594,8 @@ def draw_map(layout: Layout, scale_px_per_m: float = 60, paths: Sequence = (), p
     for person in people:  # dashed, over the expert path (which often follows the same route)
         px = _path_px(frame, person.xy)
         _dashed(img, px, person.rgb, 3)
-        _circle(img, px[0], 6, (255, 255, 255))
-        _circle(img, px[0], 4, person.rgb)
+        circle(img, px[0], 6, (255, 255, 255))
+        circle(img, px[0], 4, person.rgb)
         if len(px) > 1:
             d = px[-1] - px[max(0, len(px) - 4)]
             if np.hypot(*d) > 1e-6:
@@ -613,12 +605,12 @@ def draw_map(layout: Layout, scale_px_per_m: float = 60, paths: Sequence = (), p
     for k, (point, badge) in enumerate(badges, 1):
         if np.hypot(*(badge - point)) > 1:
             cv2.line(img, (_fx(point[0]), _fx(point[1])), (_fx(badge[0]), _fx(badge[1])), VIEW_RGB, 2, AA, SHIFT)
-            _circle(img, point, 3, VIEW_RGB)
-        _circle(img, badge, BADGE_R, (255, 255, 255))
-        _circle(img, badge, BADGE_R, VIEW_RGB, 2)
+            circle(img, point, 3, VIEW_RGB)
+        circle(img, badge, BADGE_R, (255, 255, 255))
+        circle(img, badge, BADGE_R, VIEW_RGB, 2)
         text = str(k)
-        tw, th, _ = _text_size(text, 0.4, 1)
-        _put(img, text, (int(round(badge[0] - tw / 2)), int(round(badge[1] + th / 2))), 0.4, VIEW_RGB, 1)
+        tw, th, _ = text_size(text, 0.4, 1)
+        put_text(img, text, (int(round(badge[0] - tw / 2)), int(round(badge[1] + th / 2))), 0.4, VIEW_RGB, 1)
 
     for path in paths:  # start and stop on top of everything but labels
         arr = _as_xy(path)
@@ -630,8 +622,8 @@ def draw_map(layout: Layout, scale_px_per_m: float = 60, paths: Sequence = (), p
             cv2.line(img, (_fx(start[0]), _fx(start[1])), (_fx(tip[0]), _fx(tip[1])), (255, 255, 255), 6, AA, SHIFT)
             cv2.line(img, (_fx(start[0]), _fx(start[1])), (_fx(tip[0]), _fx(tip[1])), START_RGB, 3, AA, SHIFT)
             _arrow_head(img, tip, -yaw, 9, START_RGB)
-        _circle(img, start, 9, (255, 255, 255))
-        _circle(img, start, 7, START_RGB)
+        circle(img, start, 9, (255, 255, 255))
+        circle(img, start, 7, START_RGB)
         cv2.fillPoly(img, [_pts(_octagon((stop[0], stop[1]), 10))], (255, 255, 255), AA, SHIFT)
         cv2.fillPoly(img, [_pts(_octagon((stop[0], stop[1]), 8))], STOP_RGB, AA, SHIFT)
         cv2.line(img, (_fx(stop[0] - 3.5), _fx(stop[1])), (_fx(stop[0] + 3.5), _fx(stop[1])),
@@ -644,8 +636,8 @@ def draw_map(layout: Layout, scale_px_per_m: float = 60, paths: Sequence = (), p
             _blend_rect(img, lab.box, (255, 255, 255), 0.86)
             rgb = people[int(lab.key)].rgb
             cv2.rectangle(img, lab.box[:2], (lab.box[2] - 1, lab.box[3] - 1), rgb, 1, AA)
-            _, th, _ = _text_size(lab.text, LABEL_SCALE)
-            _put(img, lab.text, (lab.box[0] + 4, lab.box[1] + 3 + th), LABEL_SCALE, _shade(rgb, 0.8), 1)
+            _, th, _ = text_size(lab.text, LABEL_SCALE)
+            put_text(img, lab.text, (lab.box[0] + 4, lab.box[1] + 3 + th), LABEL_SCALE, _shade(rgb, 0.8), 1)
         else:
             _draw_instance_label(img, lab, layout, frame, lab.key in goal_set)
 
@@ -691,9 +683,9 @@ def _path_chevrons(img: np.ndarray, px: np.ndarray, spacing: float) -> None:
 
 def _draw_room_label(img: np.ndarray, lab: Label) -> None:
     c0, r0, _, _ = lab.box
-    _, th, _ = _text_size(lab.text, ROOM_SCALE, 2, FONT_BOLD)
+    _, th, _ = text_size(lab.text, ROOM_SCALE, 2, FONT_BOLD)
     bg = tuple(int(v) for v in img[min(max(r0, 0), img.shape[0] - 1), min(max(c0, 0), img.shape[1] - 1)])
-    _put(img, lab.text, (c0 + 3, r0 + 3 + th), ROOM_SCALE, ROOM_TEXT, 2, FONT_BOLD, halo=bg)  # type: ignore[arg-type]
+    put_text(img, lab.text, (c0 + 3, r0 + 3 + th), ROOM_SCALE, ROOM_TEXT, 2, FONT_BOLD, halo=bg)  # type: ignore[arg-type]
 
 
 def _draw_instance_label(img: np.ndarray, lab: Label, layout: Layout, frame: MapFrame, goal: bool) -> None:
@@ -711,8 +703,8 @@ def _draw_instance_label(img: np.ndarray, lab: Label, layout: Layout, frame: Map
     _blend_rect(img, lab.box, (255, 255, 255), 0.86)
     border = GOAL_RGB if goal else (150, 150, 156)
     cv2.rectangle(img, (c0, r0), (c1 - 1, r1 - 1), border, 2 if goal else 1, AA)
-    _, th, _ = _text_size(lab.text, LABEL_SCALE)
-    _put(img, lab.text, (c0 + 4, r0 + 3 + th), LABEL_SCALE, GOAL_RGB if goal else TEXT, 1)
+    _, th, _ = text_size(lab.text, LABEL_SCALE)
+    put_text(img, lab.text, (c0 + 4, r0 + 3 + th), LABEL_SCALE, GOAL_RGB if goal else TEXT, 1)
 
 
 def _draw_bottom_strip(img: np.ndarray, frame: MapFrame, entries: list[str]) -> None:
@@ -724,19 +716,19 @@ def _draw_bottom_strip(img: np.ndarray, frame: MapFrame, entries: list[str]) -> 
     cv2.rectangle(img, (x0 + bar // 2, y - 3), (x0 + bar, y + 3), TEXT, 1)
     for cx in (x0, x0 + bar):
         cv2.line(img, (cx, y - 7), (cx, y + 7), TEXT, 1, AA)
-    _put(img, "1 m", (x0 + bar + 8, y + 5), LEGEND_SCALE, TEXT, 1)
+    put_text(img, "1 m", (x0 + bar + 8, y + 5), LEGEND_SCALE, TEXT, 1)
     items, _ = _bottom_layout(img.shape[1], frame, entries)
     for key, x, row in items:
         yy = y + row * LEGEND_ROW
         _legend_glyph(img, key, (x + 10, yy))
-        _put(img, LEGEND_TEXT[key], (x + 24, yy + 5), LEGEND_SCALE, TEXT, 1)
+        put_text(img, LEGEND_TEXT[key], (x + 24, yy + 5), LEGEND_SCALE, TEXT, 1)
     ax, ay = img.shape[1] - 44, y + 8  # axes glyph: x to the right, y up
     cv2.line(img, (ax, ay), (ax + 22, ay), MUTED, 1, AA)
     _arrow_head(img, (ax + 24, ay), 0.0, 6, MUTED)
     cv2.line(img, (ax, ay), (ax, ay - 20), MUTED, 1, AA)
     _arrow_head(img, (ax, ay - 22), -math.pi / 2, 6, MUTED)
-    _put(img, "x", (ax + 27, ay + 4), 0.4, MUTED, 1)
-    _put(img, "y", (ax + 5, ay - 16), 0.4, MUTED, 1)
+    put_text(img, "x", (ax + 27, ay + 4), 0.4, MUTED, 1)
+    put_text(img, "y", (ax + 5, ay - 16), 0.4, MUTED, 1)
 
 
 def _legend_glyph(img: np.ndarray, key: str, c: tuple[int, int]) -> None:
@@ -745,246 +737,19 @@ def _legend_glyph(img: np.ndarray, key: str, c: tuple[int, int]) -> None:
         cv2.line(img, (x - 10, y), (x + 10, y), PATH_CASING, 7, AA)
         cv2.line(img, (x - 10, y), (x + 10, y), PATH_RGB, 4, AA)
     elif key == "start":
-        _circle(img, (x, y), 7, START_RGB)
+        circle(img, (x, y), 7, START_RGB)
     elif key == "stop":
         cv2.fillPoly(img, [_pts(_octagon((x, y), 8))], STOP_RGB, AA, SHIFT)
         cv2.line(img, (x - 3, y), (x + 3, y), (255, 255, 255), 2, AA)
     elif key == "goal":
         cv2.rectangle(img, (x - 7, y - 6), (x + 7, y + 6), GOAL_RGB, 3, AA)
     elif key == "frame":
-        _circle(img, (x, y), 8, (255, 255, 255))
-        _circle(img, (x, y), 8, VIEW_RGB, 2)
-        _put(img, "1", (x - 4, y + 4), 0.4, VIEW_RGB, 1)
+        circle(img, (x, y), 8, (255, 255, 255))
+        circle(img, (x, y), 8, VIEW_RGB, 2)
+        put_text(img, "1", (x - 4, y + 4), 0.4, VIEW_RGB, 1)
     elif key == "person":
         cv2.line(img, (x - 10, y), (x - 3, y), PERSON_RGB, 3, AA)
         cv2.line(img, (x + 2, y), (x + 9, y), PERSON_RGB, 3, AA)
 
 
 # --- the sheet ------------------------------------------------------------------------------------------------
-TILE_GAP = 14
-CAPTION_H = 40
-MIN_TILE = 160  # frames smaller than this are enlarged (nearest neighbour, integer factor) for legibility
-SHEET_PAD = 16
-
-
-def sample_steps(n_steps: int, frames: int) -> list[int]:
-    """`frames` step indices spread evenly from the first step to the last (fewer if the episode is short)."""
-    if frames < 1:
-        raise ValueError(f"frames must be >= 1, got {frames}")
-    if n_steps < 1:
-        raise ValueError("the episode has no steps")
-    if frames == 1:
-        return [n_steps - 1]
-    return sorted({int(round(v)) for v in np.linspace(0, n_steps - 1, min(frames, n_steps))})
-
-
-def _wrap_text(text: str, scale: float, thickness: int, font: int, width: int) -> list[str]:
-    lines, cur = [], ""
-    for word in text.split():
-        trial = f"{cur} {word}".strip()
-        if cur and _text_size(trial, scale, thickness, font)[0] > width:
-            lines.append(cur)
-            cur = word
-        else:
-            cur = trial
-    return [*lines, cur] if cur else lines
-
-
-def _tile(rgb: np.ndarray, factor: int) -> np.ndarray:
-    if rgb.ndim != 3 or rgb.shape[2] != 3:
-        raise ValueError(f"frames must be (H, W, 3) RGB, got shape {rgb.shape}")
-    img = np.ascontiguousarray(rgb, dtype=np.uint8)
-    return cv2.resize(img, None, fx=factor, fy=factor, interpolation=cv2.INTER_NEAREST) if factor > 1 else img
-
-
-def _grid_layout(map_hw: tuple[int, int], n: int, tile_hw: tuple[int, int]) -> tuple[str, int]:
-    """Frames to the right of the map or below it, and how many columns: the arrangement wasting least area."""
-    mh, mw = map_hw
-    th, tw = tile_hw[0] + CAPTION_H + TILE_GAP, tile_hw[1] + TILE_GAP
-    best, best_waste = ("right", 1), math.inf
-    for cols in range(1, n + 1):
-        rows = math.ceil(n / cols)
-        gw, gh = cols * tw + TILE_GAP, rows * th + TILE_GAP
-        for where, (w, h) in (("right", (mw + gw, max(mh, gh))), ("below", (max(mw, gw), mh + gh))):
-            waste = w * h - mw * mh - n * tw * th
-            # screens are landscape: penalise portrait sheets, and very wide ones
-            waste *= 1.0 + 1.5 * max(0.0, h / w - 1.0) + max(0.0, w / h - 2.5)
-            if waste < best_waste:
-                best, best_waste = (where, cols), waste
-    return best
-
-
-def scene_sheet(scene: Scene, episode: Episode, frames: int = 6, scale_px_per_m: float = 60,
-                people: Sequence[Track] = ()) -> np.ndarray:
-    """The plan with the episode's path and goals, a title with the instruction, and sampled frames beside it."""
-    layout = scene.layout
-    if not episode.steps:
-        raise ValueError(f"episode {episode.episode_id} has no steps")
-    idx = sample_steps(len(episode.steps), frames)
-    poses = [episode.steps[k].pose for k in idx]
-    path = np.array([s.pose.as_tuple() for s in episode.steps], dtype=np.float64)
-    known = {i.instance_id for i in layout.instances}
-    goals = tuple(i for i in episode.goal.instance_ids if i in known)
-    preset = CAMERA_PRESETS.get(episode.camera)
-    hfov = preset.hfov_deg if preset else 79.0
-    plan = draw_map(layout, scale_px_per_m, paths=[path], poses=poses, highlight=goals, people=people,
-                    hfov_deg=hfov)
-
-    res = episode.steps[0].rgb.shape[:2]
-    factor = max(1, math.ceil(MIN_TILE / max(1, min(res))))
-    tiles = []
-    names = room_names(layout)
-    n_last = len(episode.steps) - 1
-    for number, k in enumerate(idx, 1):
-        step = episode.steps[k]
-        where = names.get(step.facts.room_id, step.facts.room_id.replace("_", " "))
-        tiles.append((_tile(step.rgb, factor), str(number), f"step {k}/{n_last}" + ("  STOP" if step.stop else ""),
-                      where, step.facts.goal_visible))
-    if episode.goal.goal_image is not None:
-        tiles.append((_tile(episode.goal.goal_image, factor), "", "goal image", episode.goal.description, None))
-    tile_hw = tiles[0][0].shape[:2]
-
-    where, cols = _grid_layout(plan.shape[:2], len(tiles), tile_hw)
-    rows = math.ceil(len(tiles) / cols)
-    cell_w, cell_h = tile_hw[1] + TILE_GAP, tile_hw[0] + CAPTION_H + TILE_GAP
-    grid = np.empty((rows * cell_h + TILE_GAP, cols * cell_w + TILE_GAP, 3), dtype=np.uint8)
-    grid[:] = BACKGROUND
-    for j, (img, badge, caption, sub, visible) in enumerate(tiles):
-        r, c = divmod(j, cols)
-        y, x = TILE_GAP + r * cell_h, TILE_GAP + c * cell_w
-        _draw_tile(grid, img, (x, y), badge, caption, sub, visible)
-
-    if where == "right":
-        body_w, body_h = plan.shape[1] + grid.shape[1], max(plan.shape[0], grid.shape[0])
-    else:
-        body_w, body_h = max(plan.shape[1], grid.shape[1]), plan.shape[0] + grid.shape[0]
-    width = body_w + 2 * SHEET_PAD
-    title = _title_block(episode, scene, width - 2 * SHEET_PAD)
-    height = title.shape[0] + body_h + 2 * SHEET_PAD
-    sheet = np.empty((height, width, 3), dtype=np.uint8)
-    sheet[:] = BACKGROUND
-    y0 = SHEET_PAD
-    sheet[y0:y0 + title.shape[0], SHEET_PAD:SHEET_PAD + title.shape[1]] = title
-    y0 += title.shape[0]
-    if where == "right":
-        sheet[y0:y0 + plan.shape[0], SHEET_PAD:SHEET_PAD + plan.shape[1]] = plan
-        gx = SHEET_PAD + plan.shape[1]
-        sheet[y0:y0 + grid.shape[0], gx:gx + grid.shape[1]] = grid
-    else:
-        mx = SHEET_PAD + (body_w - plan.shape[1]) // 2
-        sheet[y0:y0 + plan.shape[0], mx:mx + plan.shape[1]] = plan
-        gx = SHEET_PAD + (body_w - grid.shape[1]) // 2
-        sheet[y0 + plan.shape[0]:y0 + plan.shape[0] + grid.shape[0], gx:gx + grid.shape[1]] = grid
-    return sheet
-
-
-def _draw_tile(grid: np.ndarray, img: np.ndarray, xy: tuple[int, int], badge: str, caption: str, sub: str,
-               visible: bool | None) -> None:
-    x, y = xy
-    h, w = img.shape[:2]
-    frame_rgb = GOAL_RGB if visible is None else VISIBLE_RGB if visible else (170, 170, 176)
-    cv2.rectangle(grid, (x - 3, y - 3), (x + w + 2, y + h + 2), frame_rgb, 3 if visible is not False else 1)
-    grid[y:y + h, x:x + w] = img
-    if badge:
-        _circle(grid, (x + 15, y + 15), 11, (255, 255, 255))
-        _circle(grid, (x + 15, y + 15), 11, VIEW_RGB, 2)
-        tw, th, _ = _text_size(badge, 0.5, 1)
-        _put(grid, badge, (x + 15 - tw // 2, y + 15 + th // 2), 0.5, VIEW_RGB, 1)
-    _put(grid, caption, (x, y + h + 18), 0.5, TEXT, 1)
-    extra = "goal in view" if visible else ""
-    sub_w = w - (_text_size(extra, 0.42)[0] + 8 if extra else 0)
-    while sub and _text_size(sub, 0.42)[0] > sub_w:
-        sub = sub[:-2] + "." if len(sub) > 3 else ""
-    _put(grid, sub, (x, y + h + 35), 0.42, MUTED, 1)
-    if extra:
-        _put(grid, extra, (x + w - _text_size(extra, 0.42)[0], y + h + 35), 0.42, VISIBLE_RGB, 1)
-
-
-def _title_block(episode: Episode, scene: Scene, width: int) -> np.ndarray:
-    lines = _wrap_text(f"\"{episode.instruction}\"", 0.75, 1, FONT_BOLD, width)
-    layout = scene.layout
-    task = episode.task + (f"/{episode.task_split}" if episode.task_split else "")
-    goal = ", ".join(episode.goal.instance_ids) or episode.goal.description
-    meta = (f"{episode.scene_id}  |  {task}  |  goal: {goal}  |  {len(episode.steps)} steps, "
-            f"path {episode.path_length:.1f} m, {'start gap' if episode.task == 'track' else 'geodesic'} "
-            f"{episode.geodesic_start:.1f} m  |  "
-            f"{len(layout.rooms)} rooms, {len(layout.instances)} objects")
-    meta_lines = _wrap_text(meta, 0.48, 1, FONT, width)
-    h = 12 + 30 * len(lines) + 22 * len(meta_lines) + 6
-    block = np.empty((h, width, 3), dtype=np.uint8)
-    block[:] = BACKGROUND
-    y = 4
-    for line in lines:
-        y += 26
-        _put(block, line, (0, y), 0.75, TEXT, 1, FONT_BOLD)
-        y += 4
-    y += 2
-    for line in meta_lines:
-        y += 20
-        _put(block, line, (0, y), 0.48, MUTED, 1)
-        y += 2
-    return block
-
-
-# --- the command ----------------------------------------------------------------------------------------------
-def write_png(img: np.ndarray, out_path: str) -> None:
-    """Write an RGB image as PNG atomically: a temporary file beside `out_path`, then os.replace."""
-    if not str(out_path).lower().endswith(".png"):
-        raise ValueError(f"out_path must end in .png, got {out_path!r}")
-    directory = os.path.dirname(os.path.abspath(out_path))
-    if not os.path.isdir(directory):
-        raise FileNotFoundError(f"output directory does not exist: {directory}")
-    ok, data = cv2.imencode(".png", cv2.cvtColor(img, cv2.COLOR_RGB2BGR))
-    if not ok:
-        raise RuntimeError("PNG encoding failed")
-    fd, tmp = tempfile.mkstemp(prefix=f".{os.path.basename(out_path)}.", suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data.tobytes())
-        os.chmod(tmp, 0o644)
-        os.replace(tmp, out_path)
-    except BaseException:
-        if os.path.exists(tmp):
-            os.unlink(tmp)
-        raise
-
-
-def render_scene_sheet(seed: int, out_path: str, task: str = "objectnav", frames: int = 6,
-                       resolution: int = 224, scene: SceneConfig | None = None) -> dict:
-    """Build scene `seed`, roll out the first expert episode of `task` (episode seed 0) and write its sheet.
-
-    Writes nothing but `out_path` (atomically); returns a summary (rooms, instances, steps, path length, out).
-    """
-    from sim.rollout import RolloutConfig, Scene, make_specs, run_expert  # MuJoCo loads only when needed
-
-    if task not in TASKS:
-        raise ValueError(f"task: unknown task {task!r} (choose from {', '.join(TASKS)})")
-    if frames < 1:
-        raise ValueError(f"frames must be >= 1, got {frames}")
-    if not str(out_path).lower().endswith(".png"):
-        raise ValueError(f"out_path must end in .png, got {out_path!r}")
-    cfg = RolloutConfig(width=resolution, height=resolution)
-    built = Scene.build(seed, scene, rollout=cfg)
-    try:
-        spec = next(make_specs(built, task, 1, 0, cfg))
-        episode = run_expert(built, spec, cfg)
-        people = [Track(p.path[:, :2], instance_color(p.shirt) if p.shirt in COLORS else PERSON_RGB, p.role)
-                  for p in spec.people]
-        sheet = scene_sheet(built, episode, frames, people=people)
-    finally:
-        built.close()
-    write_png(sheet, out_path)
-    return {
-        "seed": seed,
-        "scene_id": episode.scene_id,
-        "task": task,
-        "episode_id": episode.episode_id,
-        "instruction": episode.instruction,
-        "rooms": len(built.layout.rooms),
-        "instances": len(built.layout.instances),
-        "steps": len(episode.steps),
-        "path_length": round(episode.path_length, 3),
-        "frames": len(sample_steps(len(episode.steps), frames)),
-        "size": [int(sheet.shape[1]), int(sheet.shape[0])],
-        "out": str(out_path),
-    }

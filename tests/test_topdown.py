@@ -10,6 +10,7 @@ import numpy as np
 import pytest
 
 from sim.layout import generate_layout
+from sim.scene_sheet import render_scene_sheet, sample_steps, scene_sheet, write_png
 from sim.topdown import (
     GOAL_RGB,
     PATH_RGB,
@@ -19,11 +20,7 @@ from sim.topdown import (
     instance_color,
     map_frame,
     place_labels,
-    render_scene_sheet,
-    sample_steps,
-    scene_sheet,
     world_to_pixel,
-    write_png,
 )
 
 RES = 160  # frame size for the rendered tests: small, and shown unscaled on the sheet
