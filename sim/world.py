@@ -154,7 +154,7 @@ class World:
         mujoco.mjr_readPixels(rgb, None, self._rect, con)
         rgb = rgb[::-1].copy()  # GL rows run bottom-up
         depth_img = self._depth(con) if depth else None
-        return rgb, depth_img, self.label_image() if segmentation else None
+        return rgb, depth_img, self._labels(self.visibility, con) if segmentation else None
 
     def _in_view(self) -> np.ndarray:
         """Per geom: may its bounding sphere reach into the camera's view frustum (conservative)."""
@@ -169,7 +169,10 @@ class World:
     def label_image(self, visibility: VisibilityConfig | None = None) -> np.ndarray:
         """The label image (-1: walls, floors, nothing) of the state last rendered, measured as `visibility`
         (default: this world's own) says; other settings serve to check one against another."""
-        visibility = visibility or self.visibility
+        return self._labels(visibility or self.visibility, None)
+
+    def _labels(self, visibility: VisibilityConfig, con: mujoco.MjrContext | None) -> np.ndarray:
+        """`con`: the render context already current (a render in progress), or None to make it so."""
         cols, rows = visibility.grid(self.width, self.height)
         if visibility.method == "rays":
             if visibility not in self._ray_grids:
@@ -177,7 +180,7 @@ class World:
                                                       self.height, self._option.geomgroup)
             return self._ray_grids[visibility].labels(self.data, self._geom_label, RAY_CUTOFF)
         pixels = np.empty((rows, cols, 3), dtype=np.uint8)
-        self._id_pass(mujoco.MjrRect(0, 0, cols, rows), self._context(), pixels, None)
+        self._id_pass(mujoco.MjrRect(0, 0, cols, rows), con or self._context(), pixels, None)
         return segmentation_labels(pixels, self._scene, self._geom_label, self._drawn)
 
     def _id_pass(self, rect: mujoco.MjrRect, con: mujoco.MjrContext, rgb: np.ndarray | None,
