@@ -132,7 +132,7 @@ class World:
         """RGB (H, W, 3) uint8, optional depth (H, W) float32 metres, optional label image on the visibility grid.
 
         One scene update serves every pass; the label image is `self.visibility`'s (rows, cols) grid, full
-        resolution only when it asks for it, so a step costs about one RGB frame.
+        resolution only when it asks for it, so visibility costs a small pass instead of a second frame.
         """
         self.set_robot(pose)
         mujoco.mj_kinematics(self.model, self.data)
