@@ -10,6 +10,7 @@ from dataclasses import dataclass, field, fields
 
 import numpy as np
 
+from sim.collect import Supervisor
 from sim.layout import SceneConfig
 from sim.metrics import (
     MAX_STEPS,
@@ -24,7 +25,7 @@ from sim.metrics import (
 from sim.nmpc import NMPCConfig, TrajectoryExecutor, UnicycleNMPC
 from sim.planning import arc_lengths, resample
 from sim.policy import Action, EpisodeContext, Observation, Policy, register_policy
-from sim.records import TASKS, Pose, VisibleInstance
+from sim.records import TASKS, Pose, StepFacts
 from sim.rollout import (
     RolloutConfig,
     Scene,
@@ -187,17 +188,16 @@ def _on_grid(scene: Scene, pose: Pose) -> Pose:
 
 @dataclass
 class TraceStep:
-    """What happened at one closed-loop step: where the robot was, what it saw and knew, what the policy answered."""
+    """What happened at one closed-loop step: where the robot was, what it saw and knew, what was driven."""
 
     index: int
     timestamp: float
     pose: Pose
     rgb: np.ndarray
-    action: Action | None  # None on the step the episode ended before asking the policy
-    room_id: str  # "" outside every room (in a doorway)
-    goal_distance: float  # geodesic metres to the goal (tracking: straight-line metres to the target)
-    visible: tuple[VisibleInstance, ...]  # at the recipe's visibility threshold
-    goal_visible: bool
+    action: Action | None  # what was driven; None on the step the episode ended before anyone was asked
+    facts: StepFacts  # privileged facts, as an expert rollout records them (visibility at the recipe's threshold)
+    actor: str = "policy"  # who drove: the policy, or the expert (collection with a Supervisor)
+    expert: Action | None = None  # collection: the expert's label at this state (the DAgger relabel)
 
 
 @dataclass
@@ -205,9 +205,14 @@ class EpisodeTrace:
     """A closed-loop episode as data: enough to relabel it with the expert and build it into shards."""
 
     scene_seed: int
+    scene_id: str
     spec: EpisodeSpec
     goal_image: np.ndarray | None
+    horizon: int
     steps: list[TraceStep]
+    kind: str = "eval"  # or the collection mode (hybrid, naive, expert)
+    takeover_step: int | None = None
+    takeover_reason: str = ""
 
 
 @dataclass
@@ -274,7 +279,10 @@ class Evaluator:
             pose = move
         return pose, length, blocked
 
-    def run_episode(self, scene: Scene, spec: EpisodeSpec, policy: Policy) -> EpisodeResult:
+    def run_episode(self, scene: Scene, spec: EpisodeSpec, policy: Policy,
+                    supervisor: Supervisor | None = None) -> EpisodeResult:
+        """One closed-loop episode. With a `supervisor` (collection) the expert may take over from the policy, and
+        labels every state reached; its trace (with trace=True) records who drove each step."""
         cfg, world = self.cfg, scene.world
         stage_people(world, spec)
         state: dict = {"pose": spec.start, "step": 0}
@@ -284,23 +292,26 @@ class Evaluator:
         context = EpisodeContext(spec.task, spec.instruction, cfg.step_dt, goal_image, {
             "scene": scene, "spec": spec, "pose": lambda: state["pose"], "step": lambda: state["step"]})
         policy.reset(context)
+        if supervisor is not None:
+            supervisor.reset(context, SUCCESS_DISTANCE.get(spec.task, math.inf))
+        recorder = _Recorder(scene, spec, goal_image, cfg, supervisor) if self.trace else None
         if spec.task == "track":
-            return self._run_tracking(scene, spec, policy, state)
+            return self._run_tracking(scene, spec, policy, state, supervisor, recorder)
         executor = self._executor(0.8)
         observations: list[Observation] = []
         metric = scene.goal_field(spec.goal.instance_ids)
         d0 = scene.grid.distance(metric, spec.start.x, spec.start.y)
         length, collisions, called_stop = 0.0, 0, False
         max_steps = min(cfg.max_steps, MAX_STEPS[spec.task])
-        recorder = _Recorder(scene, spec, goal_image, cfg) if self.trace else None
         for k in range(max_steps):
             state["step"] = k
-            rgb, _, seg = world.render(state["pose"], segmentation=recorder is not None)
+            pose = state["pose"]
+            rgb, _, seg = world.render(pose, segmentation=recorder is not None)
             observations.append(Observation(k, k * cfg.step_dt, rgb))
-            action = policy.act(observations, spec.instruction)
+            distance = scene.grid.distance(metric, pose.x, pose.y)
+            action, label, actor = self._decide(k, pose, distance, observations, spec, policy, supervisor)
             if recorder is not None:
-                recorder.add(k, state["pose"], rgb, seg, action, scene.grid.distance(metric, state["pose"].x,
-                                                                                     state["pose"].y))
+                recorder.add(k, pose, rgb, seg, action, distance, actor, label)
             if action.stop:
                 called_stop = True
                 break
@@ -313,9 +324,19 @@ class Evaluator:
         return EpisodeResult(spec.episode_id, spec.task, spec.task_split, scene.scene_id, spec.instruction,
                              len(observations), round(length, 4), collisions, m.success, m.spl, m.soft_spl,
                              round(d0, 4), round(d_end, 4), called_stop,
-                             trace=recorder.trace if recorder is not None else None)
+                             trace=recorder.finish() if recorder is not None else None)
 
-    def _run_tracking(self, scene: Scene, spec: EpisodeSpec, policy: Policy, state: dict) -> EpisodeResult:
+    @staticmethod
+    def _decide(k: int, pose: Pose, distance: float, observations: list[Observation], spec: EpisodeSpec,
+                policy: Policy, supervisor: Supervisor | None) -> tuple[Action, Action | None, str]:
+        """(action to drive, the expert's label or None, who drives) at step k."""
+        if supervisor is None:
+            return policy.act(observations, spec.instruction), None, "policy"
+        return supervisor.step(k, pose, distance, observations, spec.instruction,
+                               lambda: policy.act(observations, spec.instruction))
+
+    def _run_tracking(self, scene: Scene, spec: EpisodeSpec, policy: Policy, state: dict,
+                      supervisor: Supervisor | None, recorder: _Recorder | None) -> EpisodeResult:
         cfg, world = self.cfg, scene.world
         executor = self._executor(cfg.track_speed)
         meter = TrackingMeter()
@@ -326,7 +347,6 @@ class Evaluator:
         length, collisions = 0.0, 0
         last = min(reference, cap) - 1
         slot = len(scene.layout.instances)  # the target's label index in the segmentation
-        recorder = _Recorder(scene, spec, None, cfg) if self.trace else None
         for k in range(last + 1):
             state["step"] = k
             place_people(world, spec, k)
@@ -337,11 +357,11 @@ class Evaluator:
             gap = math.hypot(target[k, 0] - pose.x, target[k, 1] - pose.y)
             if not meter.update(gap, frac) or k == last:
                 if recorder is not None:
-                    recorder.add(k, pose, rgb, seg, None, gap)
+                    recorder.add(k, pose, rgb, seg, None, gap, supervisor.actor if supervisor else "policy", None)
                 break
-            action = policy.act(observations, spec.instruction)
+            action, label, actor = self._decide(k, pose, gap, observations, spec, policy, supervisor)
             if recorder is not None:
-                recorder.add(k, pose, rgb, seg, action, gap)
+                recorder.add(k, pose, rgb, seg, action, gap, actor, label)
             state["pose"], moved, blocked = self._drive(scene, executor, pose, action)
             length += moved
             collisions += blocked
@@ -351,7 +371,7 @@ class Evaluator:
                              result.steps, round(length, 4), collisions, float(result.success),
                              following_steps=result.following_steps, reference_length=reference,
                              target_collision=result.collision, lost=result.lost,
-                             trace=recorder.trace if recorder is not None else None)
+                             trace=recorder.finish() if recorder is not None else None)
 
     def run(self, policy: Policy, task: str, episodes: int, seed: int, task_split: str | None = None,
             scene_base: int = EVAL_SCENE_BASE, progress: Callable[[EpisodeResult], None] | None = None
@@ -397,17 +417,31 @@ def result_records(results: Sequence[EpisodeResult]) -> list[dict]:
 
 
 class _Recorder:
-    """Builds an episode's trace step by step (the evaluator's `trace=True`)."""
+    """Builds an episode's trace step by step (the evaluator's `trace=True`), facts as an expert rollout has them."""
 
-    def __init__(self, scene: Scene, spec: EpisodeSpec, goal_image: np.ndarray | None, cfg: RolloutConfig) -> None:
-        self.scene, self.cfg = scene, cfg
+    def __init__(self, scene: Scene, spec: EpisodeSpec, goal_image: np.ndarray | None, cfg: RolloutConfig,
+                 supervisor: Supervisor | None) -> None:
+        self.scene, self.cfg, self.supervisor = scene, cfg, supervisor
         self.goal_ids = set(spec.goal.instance_ids)
-        self.trace = EpisodeTrace(scene.seed, spec, goal_image, [])
+        self.visited: list[str] = []
+        self.trace = EpisodeTrace(scene.seed, scene.scene_id, spec, goal_image, cfg.horizon, [],
+                                  supervisor.mode if supervisor else "eval")
 
     def add(self, k: int, pose: Pose, rgb: np.ndarray, seg: np.ndarray, action: Action | None,
-            goal_distance: float) -> None:
-        visible = self.scene.world.visible(pose, seg, self.cfg.visible_fraction)
-        room = self.scene.layout.room_at(pose.x, pose.y)
-        self.trace.steps.append(TraceStep(
-            k, k * self.cfg.step_dt, pose, rgb, action, room.room_id if room else "", round(float(goal_distance), 4),
-            visible, any(v.instance_id in self.goal_ids for v in visible)))
+            goal_distance: float, actor: str, label: Action | None) -> None:
+        scene = self.scene
+        visible = scene.world.visible(pose, seg, self.cfg.visible_fraction)
+        room = scene.layout.room_at(pose.x, pose.y)
+        room_id = room.room_id if room else ""
+        if room_id and room_id not in self.visited:
+            self.visited.append(room_id)
+        facts = StepFacts(room_id, room.room_type if room else "outside", tuple(self.visited),
+                          scene.room_exits(room_id), scene.in_doorway(pose.x, pose.y), visible,
+                          any(v.instance_id in self.goal_ids for v in visible), round(float(goal_distance), 4))
+        self.trace.steps.append(TraceStep(k, k * self.cfg.step_dt, pose, rgb, action, facts, actor, label))
+
+    def finish(self) -> EpisodeTrace:
+        if self.supervisor is not None:
+            self.trace.takeover_step = self.supervisor.takeover_step
+            self.trace.takeover_reason = self.supervisor.takeover_reason
+        return self.trace

@@ -81,6 +81,7 @@ class Step:
     stop: bool
     facts: StepFacts
     depth: np.ndarray | None = None  # (H, W) float32 metres, when asked for
+    actor: str = "expert"  # who drove this step: the expert, or (collected in closed loop) the "policy"
 
 
 @dataclass(frozen=True)

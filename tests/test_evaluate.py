@@ -145,13 +145,15 @@ def test_a_trace_records_every_step_as_data_and_changes_no_figure(scene, task: s
     assert len(steps) == traced.steps and [s.index for s in steps] == list(range(traced.steps))
     assert steps[0].pose == spec.start and traced.trace.scene_seed == scene.seed
     assert all(s.rgb.shape == (CFG.height, CFG.width, 3) for s in steps)
-    assert all(v.pixel_fraction >= CFG.visible_fraction for s in steps for v in s.visible)
-    assert all(s.goal_visible == any(v.instance_id in spec.goal.instance_ids for v in s.visible) for s in steps)
+    assert all(v.pixel_fraction >= CFG.visible_fraction for s in steps for v in s.facts.visible)
+    assert all(s.facts.goal_visible == any(v.instance_id in spec.goal.instance_ids for v in s.facts.visible)
+               for s in steps)
     moved = [math.hypot(b.pose.x - a.pose.x, b.pose.y - a.pose.y) for a, b in zip(steps, steps[1:], strict=False)]
     assert 0.95 * traced.path_length <= sum(moved) <= traced.path_length + 1e-6  # chords of a driven path
     if task == "objectnav":
         assert steps[-1].action is not None and steps[-1].action.stop and traced.success == 1.0
-        assert steps[-1].goal_distance < steps[0].goal_distance and steps[-1].room_id
+        assert steps[-1].facts.goal_distance < steps[0].facts.goal_distance and steps[-1].facts.room_id
+        assert steps[-1].facts.rooms_visited[-1] == steps[-1].facts.room_id
     else:
         assert all(s.action is not None for s in steps[:-1]) and steps[-1].action is None
     assert "trace" not in __import__("sim.evaluate", fromlist=["result_records"]).result_records([traced])[0]
