@@ -51,6 +51,7 @@ STEP_FEATURES = Features({
     "target_text": Value("string"),
     "annotator": Value("string"),
     "cot_dropped_reason": Value("string"),
+    "actor": Value("string"),  # who drove the step: "expert", or "policy" in episodes collected in closed loop
 })
 EPISODE_FEATURES = Features({
     "episode_id": Value("string"),
@@ -119,6 +120,7 @@ def step_table(item: EpisodeSamples, jpeg_quality: int) -> pa.Table:
             "target_text": s.target_text,
             "annotator": s.annotator,
             "cot_dropped_reason": s.cot_dropped_reason,
+            "actor": s.step.actor,
         }
         for s in item.samples
     ]
