@@ -31,6 +31,8 @@ class CheckpointPolicy:
         self.model, self.tokenizer, self.meta = load_checkpoint(checkpoint, device)
         self.model.eval()
         self.cfg = self.model.cfg
+        if self.cfg.torch_threads:  # as in training: on an oversubscribed CPU one thread is ~10x faster than two
+            torch.set_num_threads(self.cfg.torch_threads)
         self.prompts = PromptBuilder(self.tokenizer, self.cfg)
         self.ids = self.prompts.ids
         self.stop_threshold = stop_threshold
