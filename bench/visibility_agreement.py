@@ -22,6 +22,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import sim  # noqa: E402, F401  (first: picks the headless GL backend before MuJoCo loads)
 from sim.layout import SceneConfig  # noqa: E402
+from sim.records import Pose  # noqa: E402
 from sim.rollout import RolloutConfig, Scene  # noqa: E402
 from sim.visibility import VisibilityConfig  # noqa: E402
 from sim.visibility_check import measure_agreement  # noqa: E402
@@ -44,8 +45,6 @@ def rgb_ms(cfg: RolloutConfig, seed: int, frames: int = 200) -> float:
     scene = Scene.build(seed, SceneConfig(3, 8), cfg)
     try:
         room = scene.layout.rooms[0].rect
-        from sim.records import Pose
-
         poses = [Pose(room.center[0], room.center[1], 0.1 * k) for k in range(63)]
         for pose in poses[:5]:
             scene.world.render(pose, segmentation=False)

@@ -125,5 +125,5 @@ def measure_agreement(scene_seeds: Iterable[int], episodes_per_task: int, candid
 def _goal_visible(above: dict[int, float], goal: set[int], task: str) -> bool:
     """The rollout's rule: a goal instance above the threshold; the tracked person also not filling the frame."""
     if task == "track":
-        return any(above.get(k, 0.0) < MAX_VIEW_FRACTION and k in above for k in goal)
+        return any(k in above and above[k] < MAX_VIEW_FRACTION for k in goal)
     return bool(goal & above.keys())
