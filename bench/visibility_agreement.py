@@ -6,7 +6,7 @@ of (frame, instance) pairs above the visibility threshold in either on which bot
 share of frames whose goal-visible flag agrees (target >= 0.99), and each candidate's CPU milliseconds per frame
 beside the RGB frame's own.
 
-    python bench/visibility_agreement.py [--scenes 3] [--episodes 4] [--resolution 224]
+    python bench/visibility_agreement.py [--scenes 3] [--first-scene 0] [--episodes 4] [--resolution 224]
                                          [--explore-share 0.5] [--candidates segmentation:64 rays:32 ...]
 """
 
@@ -28,8 +28,8 @@ from sim.visibility import VisibilityConfig  # noqa: E402
 from sim.visibility_check import measure_agreement  # noqa: E402
 
 TARGETS = {"pair_agreement": 0.98, "goal_agreement": 0.99}
-DEFAULT_CANDIDATES = ("segmentation:32", "segmentation:48", "segmentation:64", "segmentation:96", "rays:32",
-                      "rays:48", "rays:64")
+DEFAULT_CANDIDATES = ("segmentation:64", "segmentation:96", "segmentation:128", "segmentation:160", "rays:32",
+                      "rays:64")
 
 
 def candidate(text: str) -> VisibilityConfig:
@@ -58,7 +58,8 @@ def rgb_ms(cfg: RolloutConfig, seed: int, frames: int = 200) -> float:
 
 def main() -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--scenes", type=int, default=3, help="apartments, seeds 0.. (default 3)")
+    p.add_argument("--scenes", type=int, default=3, help="apartments (default 3)")
+    p.add_argument("--first-scene", type=int, default=0, help="seed of the first apartment (default 0)")
     p.add_argument("--episodes", type=int, default=4, help="expert episodes per task and apartment (default 4)")
     p.add_argument("--resolution", type=int, default=224, help="square frame size (default 224)")
     p.add_argument("--explore-share", type=float, default=0.5,
@@ -66,7 +67,8 @@ def main() -> dict:
     p.add_argument("--candidates", type=candidate, nargs="+", default=[candidate(c) for c in DEFAULT_CANDIDATES])
     args = p.parse_args()
     cfg = RolloutConfig(width=args.resolution, height=args.resolution, explore_share=args.explore_share)
-    results = measure_agreement(range(args.scenes), args.episodes, args.candidates, cfg, SceneConfig(3, 8))
+    seeds = range(args.first_scene, args.first_scene + args.scenes)
+    results = measure_agreement(seeds, args.episodes, args.candidates, cfg, SceneConfig(3, 8))
     rgb = rgb_ms(cfg, 0)
     print(f"{results[0].frames} frames, {args.scenes} apartments x 4 tasks x {args.episodes} episodes, "
           f"{args.resolution}x{args.resolution}, threshold {cfg.visible_fraction:.3f}; RGB frame {rgb:.2f} ms")
