@@ -142,3 +142,17 @@ def step_map(scene_seed: int, scenes: ScenesSpec, path: Sequence[dict[str, float
     if not ok:
         raise RuntimeError("PNG encoding failed")
     return data_uri("image/png", png.tobytes())
+
+
+def lines(series: dict[str, Sequence[float]], xlabel: str, ylabel: str) -> str:
+    """A line per named series over 0, 1, 2 ... (e.g. loop rounds), as an SVG data URI."""
+    fig, ax = plt.subplots(figsize=(6.4, 3.2))
+    for name, values in series.items():
+        ax.plot(range(len(values)), values, marker="o", label=name)
+    ax.set_xlabel(xlabel)
+    ax.set_ylabel(ylabel)
+    ax.set_ylim(0, 1)
+    ax.grid(alpha=0.3)
+    if series:
+        ax.legend(fontsize=8, loc="best")
+    return _svg(fig)

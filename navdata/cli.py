@@ -107,6 +107,7 @@ def build_parser() -> argparse.ArgumentParser:
     from navdata.audit_cli import register as register_audit_command
     from navdata.cli_build import register as register_build_commands
     from navdata.cli_data import register as register_data_commands
+    from navdata.cli_loop import register as register_loop_command
     from navdata.cli_train import add_eval_flags, register_checkpoint_policy
     from navdata.cli_train import register as register_train_command
     from sim.mjcf import CAMERA_PRESETS
@@ -124,6 +125,7 @@ def build_parser() -> argparse.ArgumentParser:
     register_build_commands(sub)
     register_audit_command(sub)
     register_data_commands(sub)
+    register_loop_command(sub)
     register_train_command(sub)
     register_checkpoint_policy()
 

@@ -374,9 +374,10 @@ class Evaluator:
                              trace=recorder.finish() if recorder is not None else None)
 
     def run(self, policy: Policy, task: str, episodes: int, seed: int, task_split: str | None = None,
-            scene_base: int = EVAL_SCENE_BASE, progress: Callable[[EpisodeResult], None] | None = None
-            ) -> list[EpisodeResult]:
-        """`episodes` episodes, EPISODES_PER_SCENE per apartment, apartments seeded from `seed`."""
+            scene_base: int = EVAL_SCENE_BASE, progress: Callable[[EpisodeResult], None] | None = None,
+            supervisor: Supervisor | None = None) -> list[EpisodeResult]:
+        """`episodes` episodes, EPISODES_PER_SCENE per apartment, apartments seeded from `seed` (scene seeds
+        `scene_base + 1000 seed + i`: evaluation apartments by default, training ones for collection)."""
         if task not in TASKS:
             raise ValueError(f"unknown task {task!r} (choose from {', '.join(TASKS)})")
         if episodes < 1:
@@ -389,7 +390,7 @@ class Evaluator:
             try:
                 want = min(EPISODES_PER_SCENE, episodes - len(results))
                 for spec in make_specs(scene, task, want, seed, self.cfg, task_split):
-                    results.append(self.run_episode(scene, spec, policy))
+                    results.append(self.run_episode(scene, spec, policy, supervisor))
                     if progress:
                         progress(results[-1])
             except EpisodeUnavailable:

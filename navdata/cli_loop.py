@@ -1,0 +1,43 @@
+"""`navdata loop`: rounds of evaluate -> collect (expert takeovers, DAgger labels) -> build -> post-train."""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+from navdata.cli_args import fail
+
+
+def run_loop_command(args: argparse.Namespace) -> int:
+    from navdata.loop import LoopError, load_loop, run_loop
+    from navdata.recipe import RecipeError
+
+    try:
+        spec, recipe = load_loop(args.loop)
+        report = run_loop(spec, recipe, Path(args.out).resolve(), progress=not args.quiet)
+    except RecipeError as error:
+        return fail(f"loop error: {error}")
+    except LoopError as error:
+        return fail(f"loop refused: {error}")
+    for row in report["rounds"]:
+        figures = "  ".join(f"{task} " + " ".join(f"{k}={v:.3f}" for k, v in f.items() if k != "episodes")
+                            for task, f in row["eval"].items())
+        print(f"  round {row['round']}: {figures}  kept {row['collected']['kept_episodes']} episodes")
+    final = report["final_eval"]["figures"]
+    print("  final:   " + "  ".join(f"{task} " + " ".join(f"{k}={v:.3f}" for k, v in f.items() if k != "episodes")
+                                   for task, f in final.items()))
+    print(f"  report   {Path(args.out) / 'report.html'}")
+    return 0
+
+
+def register(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "loop", help="close the loop: evaluate a checkpoint, collect expert-corrected episodes, post-train, repeat",
+        description="Each round evaluates the current checkpoint on the evaluation apartments, collects episodes on "
+        "training apartments (hybrid: the expert takes over when the learner is stuck, oscillates, fails or times "
+        "out; naive; or expert only), builds them into shards with expert (DAgger) labels, and post-trains on the "
+        "original shards plus the collected ones. Rerun the same command to resume.")
+    parser.add_argument("loop", help="loop spec YAML, e.g. manifests/loop-compact.yaml")
+    parser.add_argument("--out", required=True, help="loop folder: one round-NN/ per round, report.json/.html")
+    parser.add_argument("--quiet", action="store_true", help="no progress bars")
+    parser.set_defaults(handler=run_loop_command)

@@ -1,0 +1,334 @@
+"""`navdata loop`: from a checkpoint's closed-loop failures to expert-corrected shards, then post-training, round
+after round.
+
+Each round r, in `OUT/round-<r>/`:
+1. `eval.json`: the current checkpoint on the held-out evaluation apartments (scene seeds >= 900000);
+2. `collected/`: episodes collected on training apartments only (scene seeds `collect.scene_base + 1000 r + i`,
+   checked to stay below 900000), by `collect.mode` (sim.collect): `hybrid` (the learner drives, the expert takes
+   over when it is stuck, oscillates, fails or times out), `naive` (the learner alone; only successes are kept) or
+   `expert` (the expert from the same start states). Every step's label is the expert's at the state reached
+   (DAgger), and records who drove. The episodes are built like any build (think selection, annotator, filters,
+   memory, shards) from the loop's labelling recipe, with the round's provenance in the manifest;
+3. `train/`: post-training from the current checkpoint (its weights, optimiser, schedule and tokenizer) on the
+   original shards plus every round's collected shards so far, by SFT, for `train.steps_per_round` more steps;
+4. `round.json`: the round's figures; its checkpoint starts the next round.
+Every stage writes its result last and atomically, so rerunning the same command after a kill resumes: finished
+stages are reused, a killed build or training resumes, and a killed evaluation or collection runs again (both are
+deterministic given the checkpoint and seeds).
+"""
+
+from __future__ import annotations
+
+import json
+import shutil
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from tqdm import tqdm
+
+from navdata.fsutil import OutputRefused, claim_output, read_text_capped, write_json_atomic, write_text_atomic
+from navdata.recipe import MAX_CONFIG_BYTES, RecipeError, load_yaml, parse_config, parse_recipe
+from sim.collect import COLLECT_MODES, TakeoverRules
+from sim.records import TASKS
+
+EVAL_SEED_BASE = 900_000
+
+
+class LoopError(ValueError):
+    """A loop spec or state that cannot be used (one line for the user)."""
+
+
+@dataclass(frozen=True)
+class CollectSpec:
+    mode: str = "hybrid"
+    episodes: dict[str, int] = field(default_factory=lambda: {"objectnav": 8})  # per task, per round
+    scene_base: int = 100_000
+    takeover: TakeoverRules = field(default_factory=TakeoverRules)
+
+    def __post_init__(self) -> None:
+        if self.mode not in COLLECT_MODES:
+            raise ValueError(f"mode: must be one of {', '.join(COLLECT_MODES)}")
+        for task, n in self.episodes.items():
+            if task not in TASKS or n < 0:
+                raise ValueError(f"episodes.{task}: a task ({', '.join(TASKS)}) and a count >= 0")
+        if not self.scene_base >= 0 or self.scene_base + 1000 * 100 > EVAL_SEED_BASE:
+            raise ValueError(f"scene_base: collection apartments must stay below {EVAL_SEED_BASE} for 100 rounds")
+
+
+@dataclass(frozen=True)
+class EvalSpec:
+    episodes: dict[str, int] = field(default_factory=lambda: {"objectnav": 10, "track": 10})
+    seed: int = 0
+
+    def __post_init__(self) -> None:
+        for task, n in self.episodes.items():
+            if task not in TASKS or n < 1:
+                raise ValueError(f"episodes.{task}: a task ({', '.join(TASKS)}) and a count >= 1")
+
+
+@dataclass(frozen=True)
+class PostTrainSpec:
+    steps_per_round: int = 100
+    rl_lambda: float = 0.0  # the paper's RL weight (0.01); the PPO term is not built yet, so only 0 is accepted
+
+    def __post_init__(self) -> None:
+        if self.steps_per_round < 1:
+            raise ValueError("steps_per_round: must be >= 1")
+        if self.rl_lambda != 0.0:
+            raise ValueError("rl_lambda: the PPO-clip term is not implemented; post-training is SFT (0.0)")
+
+
+@dataclass(frozen=True)
+class RolloutSpec:
+    width: int = 128
+    height: int = 128
+    max_steps: int = 300  # goal tasks' step cap in evaluation and collection
+
+    def config(self) -> Any:
+        from sim.config import RolloutConfig
+
+        return RolloutConfig(width=self.width, height=self.height, max_steps=self.max_steps)
+
+
+@dataclass(frozen=True)
+class LoopSpec:
+    name: str
+    start: str  # the checkpoint the first round starts from (RUN/checkpoints/last)
+    data: tuple[str, ...]  # the original shards the post-training mixes in
+    rounds: int = 2
+    seed: int = 0
+    collect: CollectSpec = field(default_factory=CollectSpec)
+    evaluate: EvalSpec = field(default_factory=EvalSpec)
+    train: PostTrainSpec = field(default_factory=PostTrainSpec)
+    rollout: RolloutSpec = field(default_factory=RolloutSpec)
+
+    def __post_init__(self) -> None:
+        if not 1 <= self.rounds <= 100:
+            raise ValueError("rounds: must be in [1, 100]")
+
+
+def load_loop(path: str | Path) -> tuple[LoopSpec, Any]:
+    """The loop spec and its labelling recipe (a recipe without a source section); one-line errors."""
+    data = load_yaml(path)
+    if not isinstance(data, dict):
+        raise RecipeError(f"{path}: must be a mapping")
+    data = dict(data)
+    labeling = data.pop("labeling", None) or {}  # the labelling half of a build recipe, judged as one
+    if not isinstance(labeling, dict):
+        raise RecipeError("labeling: must be a mapping (annotator, filters, think, memory, shards, camera)")
+    spec = parse_config(data, LoopSpec)
+    labeling = {"name": f"{spec.name}-collected", "seed": spec.seed, **labeling}
+    try:
+        recipe = parse_recipe(labeling, simulated=False)
+    except RecipeError as error:
+        raise RecipeError(f"labeling.{error}") from None
+    if recipe.trajectory.horizon != spec.rollout.config().horizon:
+        raise RecipeError("labeling.trajectory.horizon: must be the rollouts' horizon")
+    return spec, recipe
+
+
+def _checkpoint(path: str | Path) -> Path:
+    path = Path(path)
+    if not (path / "model.safetensors").is_file() or not (path / "config.json").is_file():
+        raise LoopError(f"{path}: not a training checkpoint (model.safetensors, config.json)")
+    return path.resolve()
+
+
+def _read_json(path: Path) -> dict[str, Any] | None:
+    try:
+        return json.loads(read_text_capped(path, MAX_CONFIG_BYTES * 64))
+    except (FileNotFoundError, ValueError):
+        return None
+
+
+def _policy(checkpoint: Path, cfg: Any, seed: int) -> Any:
+    from trainers.policy import checkpoint_policy
+
+    return checkpoint_policy(cfg, seed, checkpoint=str(checkpoint))
+
+
+def evaluate_checkpoint(checkpoint: Path, spec: LoopSpec, progress: bool) -> dict[str, Any]:
+    """Closed-loop figures per task on the evaluation apartments (the same episodes every round), and the
+    per-episode records under `episodes`."""
+    from sim.evaluate import Evaluator, aggregate, result_records
+
+    cfg = spec.rollout.config()
+    figures: dict[str, Any] = {}
+    episodes: list[dict[str, Any]] = []
+    for task, n in sorted(spec.evaluate.episodes.items()):
+        policy = _policy(checkpoint, cfg, spec.evaluate.seed)
+        with tqdm(total=n, desc=f"eval {task}", unit="ep", disable=not progress) as bar:
+            results = Evaluator(cfg).run(policy, task, n, spec.evaluate.seed, progress=lambda r: bar.update(1))
+        figures[task] = aggregate(results)
+        episodes += result_records(results)
+    return {"checkpoint": str(checkpoint), "figures": figures, "episodes": episodes}
+
+
+def collect_round(checkpoint: Path, spec: LoopSpec, round_index: int, progress: bool) -> tuple[list, dict]:
+    """The round's kept episodes (sim Episodes: naive keeps the learner's successes, hybrid and expert what ends in
+    success) and what happened per task: episodes run and kept, takeovers by reason, kept steps by who drove."""
+    from sim.collect import Supervisor, trace_episode
+    from sim.evaluate import Evaluator, ExpertPolicy
+
+    cfg = spec.rollout.config()
+    episodes, facts = [], {}
+    scene_base = spec.collect.scene_base
+    for task, n in sorted(spec.collect.episodes.items()):
+        if not n:
+            continue
+        supervisor = Supervisor(ExpertPolicy(cfg), spec.collect.mode, spec.collect.takeover)
+        with tqdm(total=n, desc=f"collect {task} ({spec.collect.mode})", unit="ep", disable=not progress) as bar:
+            results = Evaluator(cfg, trace=True).run(
+                _policy(checkpoint, cfg, spec.seed), task, n, round_index, scene_base=scene_base,
+                supervisor=supervisor, progress=lambda r: bar.update(1))
+        seeds = {r.trace.scene_seed for r in results}
+        if max(seeds) >= EVAL_SEED_BASE:  # never: CollectSpec bounds scene_base, and rounds are at most 100
+            raise LoopError(f"collection reached evaluation apartment {max(seeds)}")
+        takeovers: dict[str, int] = {}
+        actors = {"policy": 0, "expert": 0}
+        kept = [trace_episode(r.trace, camera=cfg.camera, step_dt=cfg.step_dt) for r in results if r.success >= 1.0]
+        for result in results:
+            reason = result.trace.takeover_reason
+            if reason:
+                takeovers[reason] = takeovers.get(reason, 0) + 1
+        for episode in kept:
+            for step in episode.steps:
+                actors[step.actor] += 1
+        episodes += kept
+        facts[task] = {"episodes": n, "kept": len(kept), "takeovers": dict(sorted(takeovers.items())),
+                       "steps_by_actor": actors, "scene_base": scene_base}
+    return episodes, facts
+
+
+def _prepare_run(run: Path, parent: Path) -> None:
+    """Lay out a post-training run that resumes from `parent`: its tokenizer, and its checkpoint as the run's last."""
+    if (run / "checkpoints").is_dir():
+        return  # already laid out (a resumed round)
+    staging = run.with_name(run.name + ".staging")
+    shutil.rmtree(staging, ignore_errors=True)
+    (staging / "checkpoints").mkdir(parents=True)
+    shutil.copytree(parent / "tokenizer", staging / "tokenizer")
+    shutil.copytree(parent, staging / "checkpoints" / parent.name, symlinks=False)
+    (staging / "checkpoints" / "last").symlink_to(parent.name)
+    staging.replace(run)
+
+
+def post_train(parent: Path, data: list[str], run: Path, steps: int, progress: bool) -> Path:
+    from trainers.config import from_dict
+    from trainers.train import train
+
+    meta = json.loads((parent / "config.json").read_text())
+    cfg = from_dict(meta["train_config"])
+    cfg = type(cfg)(**{**cfg.__dict__, "max_steps": int(meta["step"]) + steps, "time_budget_min": 0.0})
+    _prepare_run(run, parent)
+    train(cfg, data, run, progress=progress)
+    return (run / "checkpoints" / "last").resolve()
+
+
+def run_loop(spec: LoopSpec, recipe: Any, out: Path, progress: bool = True) -> dict[str, Any]:
+    """Run (or resume) every round; returns the report (also written as report.json and report.html)."""
+    from navdata.build import build
+    from navdata.execution.units import GivenEpisodes
+
+    checkpoint = _checkpoint(spec.start)
+    for d in spec.data:
+        if _read_json(Path(d) / "manifest.json") is None:
+            raise LoopError(f"data {d}: not a navdata build or mix (no manifest.json)")
+    try:
+        owned = claim_output(out, "loop", subfolders=tuple(f"round-{r:02d}" for r in range(spec.rounds)))
+    except OutputRefused as error:
+        raise LoopError(str(error)) from None
+    with owned:
+        if owned.record.get("command") != "loop":
+            raise LoopError(f"{out}: holds a navdata {owned.record.get('command')} output, not a loop")
+        spec_path = out / "loop.json"
+        recorded = _read_json(spec_path)
+        asked = {"spec": json.loads(json.dumps(spec, default=lambda o: o.__dict__)), "start": str(checkpoint)}
+        if recorded is not None and recorded != asked:
+            raise LoopError(f"{out}: holds a loop with another spec or start; choose another --out")
+        write_json_atomic(spec_path, asked)
+        rounds: list[dict[str, Any]] = []
+        buffers: list[str] = []
+        for r in range(spec.rounds):
+            folder = out / f"round-{r:02d}"
+            done = _read_json(folder / "round.json")
+            if done is None:
+                done = _round(spec, recipe, checkpoint, folder, r, buffers, build, GivenEpisodes, progress)
+            rounds.append(done)
+            if done["collected"]["kept_episodes"]:
+                buffers.append(str(folder / "collected"))
+            checkpoint = Path(done["checkpoint"])
+        report = {"name": spec.name, "mode": spec.collect.mode, "rounds": rounds,
+                  "final_eval": _final_eval(spec, checkpoint, out, progress)}
+        write_json_atomic(out / "report.json", report)
+        write_text_atomic(out / "report.html", report_html(report))
+    return report
+
+
+def _final_eval(spec: LoopSpec, checkpoint: Path, out: Path, progress: bool) -> dict[str, Any]:
+    path = out / "final-eval.json"
+    figures = _read_json(path)
+    if figures is None:
+        figures = evaluate_checkpoint(checkpoint, spec, progress)
+        write_json_atomic(path, figures)
+    return figures
+
+
+def _round(spec: LoopSpec, recipe: Any, checkpoint: Path, folder: Path, r: int, buffers: list[str], build: Any,
+           given: Any, progress: bool) -> dict[str, Any]:
+    evaluation = _read_json(folder / "eval.json")
+    if evaluation is None:
+        evaluation = evaluate_checkpoint(checkpoint, spec, progress)
+        write_json_atomic(folder / "eval.json", evaluation)
+    collected_dir = folder / "collected"
+    collected = _read_json(folder / "collected.json")
+    if collected is None:
+        episodes, facts = collect_round(checkpoint, spec, r, progress)
+        steps = 0
+        if episodes:
+            parent = json.loads((checkpoint / "config.json").read_text())
+            provenance = {"round": r, "mode": spec.collect.mode, "parent_checkpoint": str(checkpoint),
+                          "parent_step": parent.get("step"), "parent_data": parent.get("data"), "by_task": facts,
+                          "scene_seeds": sorted({e.scene_seed for e in episodes})}
+            source = given(episodes, sections={"loop": provenance}, description={"from": "closed-loop collection"})
+            steps = build(recipe, collected_dir, progress=progress, source=source).manifest["dataset"]["steps"]
+        collected = {"kept_episodes": len(episodes), "steps": steps, "by_task": facts}
+        write_json_atomic(folder / "collected.json", collected)
+    kept = collected["kept_episodes"]
+    data = [*spec.data, *buffers, *([str(collected_dir)] if kept else [])]
+    new_checkpoint = post_train(checkpoint, data, folder / "train", spec.train.steps_per_round, progress)
+    summary = {"round": r, "checkpoint": str(new_checkpoint), "parent_checkpoint": str(checkpoint),
+               "eval": evaluation["figures"],
+               "collected": collected,
+               "buffer_datasets": len(data) - len(spec.data)}
+    write_json_atomic(folder / "round.json", summary)
+    return summary
+
+
+def report_html(report: dict[str, Any]) -> str:
+    """One self-contained page: per-round closed-loop figures as a chart (inline SVG) and a table."""
+    import html
+
+    from navdata.audit_plots import lines
+
+    rows = report["rounds"] + [{"round": len(report["rounds"]), "eval": report["final_eval"]["figures"],
+                                "collected": {"kept_episodes": "", "steps": "", "by_task": {}}}]
+    series: dict[str, list[float]] = {}
+    for row in rows:
+        for task, figures in row["eval"].items():
+            for key in ("SR", "SoftSPL", "TR"):
+                if key in figures:
+                    series.setdefault(f"{task} {key}", []).append(figures[key])
+    chart = f"<img alt='closed-loop figures per round' src='{lines(series, 'round', 'score')}'>"
+    table = "".join(
+        f"<tr><td>{row['round']}</td><td>{html.escape(json.dumps(row['eval'], sort_keys=True))}</td>"
+        f"<td>{row['collected']['kept_episodes']}</td><td>{row['collected']['steps']}</td>"
+        f"<td>{html.escape(json.dumps(row['collected']['by_task'], sort_keys=True))}</td></tr>" for row in rows)
+    return ("<!doctype html><html><head><meta charset='utf-8'><meta http-equiv='Content-Security-Policy' "
+            "content=\"default-src 'none'; style-src 'unsafe-inline'; img-src data:\">"
+            f"<title>navdata loop {html.escape(report['name'])}</title><style>body{{font-family:sans-serif;"
+            "margin:2em}}td{{border:1px solid #ccc;padding:4px;font-size:12px}}</style></head><body>"
+            f"<h1>navdata loop: {html.escape(report['name'])} ({html.escape(report['mode'])})</h1>{chart}"
+            "<table><tr><th>round</th><th>closed-loop figures at the round's start</th><th>kept episodes</th>"
+            f"<th>steps</th><th>collection</th></tr>{table}</table></body></html>")
