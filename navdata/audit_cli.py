@@ -9,7 +9,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from navdata.audit import Audit, AuditError, audit, load_dataset, num, pct
+from navdata.audit.dataset import Audit, AuditError, audit, num, pct, read_build
 from navdata.cli_args import int_within
 from navdata.fsutil import write_text_atomic
 
@@ -44,9 +44,9 @@ def _summary(a: Audit) -> str:
 
 
 def run_audit(args: argparse.Namespace) -> int:
-    from navdata.audit_ratings import agreement, export_sample, read_ratings
+    from navdata.audit.ratings import agreement, export_sample, read_ratings
 
-    dataset = load_dataset(args.dir)
+    dataset = read_build(args.dir)
     if args.export_sample is not None:
         if args.compare or args.import_ratings:
             raise AuditError("--export-sample writes a rater file; it does not combine with --compare or "
@@ -57,11 +57,11 @@ def run_audit(args: argparse.Namespace) -> int:
               f"`navdata audit {args.dir} --import-ratings {out} --out report.html`)")
         return 0
     out = _out_path(args.out, (".html", ".htm"), "a report")
-    from navdata.audit_report import choose_samples, render
+    from navdata.audit.report import choose_samples, render
 
     audits = [audit(dataset)]
     if args.compare:
-        audits.append(audit(load_dataset(args.compare)))
+        audits.append(audit(read_build(args.compare)))
     ratings = agreement(*read_ratings(Path(args.import_ratings), dataset)) if args.import_ratings else None
     samples = choose_samples(audits, args.sample, args.seed)
     write_text_atomic(out, render(audits, samples, args.frames, ratings))

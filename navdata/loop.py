@@ -310,7 +310,7 @@ def report_html(report: dict[str, Any]) -> str:
     """One self-contained page: per-round closed-loop figures as a chart (inline SVG) and a table."""
     import html
 
-    from navdata.audit_plots import lines
+    from navdata.audit.plots import lines
 
     rows = report["rounds"] + [{"round": len(report["rounds"]), "eval": report["final_eval"]["figures"],
                                 "collected": {"kept_episodes": "", "steps": "", "by_task": {}}}]

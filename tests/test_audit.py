@@ -26,7 +26,7 @@ import pytest
 from test_build import TINY
 
 from annotators.records import named_categories
-from navdata.audit import audit, distinct_n, load_dataset, repetition
+from navdata.audit.dataset import audit, distinct_n, read_build, repetition
 from navdata.build import build
 from navdata.cli import main
 from navdata.recipe import parse_recipe
@@ -215,7 +215,7 @@ def test_figures_match_values_recomputed_from_the_shards(built: tuple[Path, Path
     for d, figures in ((b, shown[0]), (a, shown[1])):
         want = recompute(d)
         _check_figures(figures, want)
-        _check_figures(audit(load_dataset(d)).figures, want)
+        _check_figures(audit(read_build(d)).figures, want)
     real, crafted = recompute(a), recompute(b)
     assert real["drops"] and sum(real["drops"].values()) >= 5, "the tight length filters must bite"
     assert {r for _, r in real["drops"]} >= {"think_too_long"}
@@ -362,9 +362,9 @@ def test_shards_without_the_visible_column_still_audit(built: tuple[Path, Path],
     for shard in (old / "data").glob("*.parquet"):
         table = pq.read_table(shard)
         pq.write_table(table.drop_columns(["visible"]), shard)
-    result = audit(load_dataset(old))
+    result = audit(read_build(old))
     assert result.figures["grounding"] is None
-    assert result.figures["think"] == audit(load_dataset(built[0])).figures["think"]
+    assert result.figures["think"] == audit(read_build(built[0])).figures["think"]
     out = tmp_path / "old.html"
     assert main(["audit", str(old), "--out", str(out), "--sample", "0"]) == 0
     assert "rebuild to audit grounding" in out.read_text()

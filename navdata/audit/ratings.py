@@ -14,8 +14,8 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from navdata.audit import AnnotationView, AuditError, Dataset, annotations
-from navdata.audit_plots import data_uri
+from navdata.audit.dataset import AnnotationView, AuditError, Dataset, annotations
+from navdata.audit.plots import data_uri
 from navdata.fsutil import parse_json, read_text_capped, write_text_atomic
 
 MAX_RATINGS_BYTES = 256 << 20  # a rater's file: a few kilobytes per rated sample

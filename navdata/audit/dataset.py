@@ -119,7 +119,7 @@ def _read_parquet(path: Path, columns: list[str]) -> pa.Table:
         raise AuditError(f"{path}: cannot read Parquet ({str(error).splitlines()[0]})") from None
 
 
-def load_dataset(path: str | Path) -> Dataset:
+def read_build(path: str | Path) -> Dataset:
     """Read a `navdata build` output directory; AuditError (one line) when it is not one."""
     root = Path(path)
     if not root.exists():

@@ -13,8 +13,8 @@ import random
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from navdata.audit import AnnotationView, Audit, num, pct
-from navdata.audit_plots import COLOURS, bars, data_uri, histograms, step_map
+from navdata.audit.dataset import AnnotationView, Audit, num, pct
+from navdata.audit.plots import COLOURS, bars, data_uri, histograms, step_map
 from sim.mjcf import CAMERA_PRESETS
 
 FIGURES_ID = "audit-figures"
