@@ -10,10 +10,11 @@ through the frame's pixel centres, whose label shares stand for the instances' p
 - `rays`: `mj_multiRay` from the camera through a `resolution`-wide grid of pixel centres, no GL at all.
 
 `bench/visibility_agreement.py` measures both against full-resolution segmentation and prices them. Chosen by
-that measurement (2,087 frames of every task at 224 px, 1 % threshold): `segmentation` at 96 px agrees on 98.2 % of
-the (frame, instance) pairs above the threshold in either and on 99.7 % of goal-visible flags; 64 px falls to
-96.8 %. On llvmpipe a pass costs per triangle, hardly per pixel, so going lower saves little, while rays cost
-about 2 us each: a 32x32 grid already costs more than the 96 px pass and agrees on only 93 %.
+that measurement (3,728 frames of every task in 7 apartments at 224 px, 1 % threshold): `segmentation` at 160 px
+agrees on 98.7 % of the (frame, instance) pairs above the threshold in either and on 99.9 % of goal-visible flags;
+96 px (98.0 %) and 128 px (98.2 %) sit on the 98 % bar and miss it in some apartments. On llvmpipe a pass costs per
+triangle, hardly per pixel (160 px costs about 1.2x the 96 px pass), while rays cost about 2 us each: a 32x32
+grid already costs more than the 160 px pass and agrees on only 93 %.
 """
 
 from __future__ import annotations

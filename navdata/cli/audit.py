@@ -10,7 +10,7 @@ import argparse
 from pathlib import Path
 
 from navdata.audit.dataset import Audit, AuditError, audit, num, pct, read_build
-from navdata.cli_args import int_within
+from navdata.cli.args import int_within
 from navdata.fsutil import write_text_atomic
 
 

@@ -10,7 +10,7 @@ import argparse
 from pathlib import Path
 from typing import Any
 
-from navdata.cli_args import fail, int_within
+from navdata.cli.args import fail, int_within
 
 
 def run_train(args: argparse.Namespace) -> int:

@@ -16,8 +16,8 @@ from pathlib import Path
 
 from annotators import AnnotatorUnavailable, ErrorBudgetExceeded
 from navdata.build import BuildFailed, BuildRefused, build
-from navdata.cli_args import ANNOTATION_FAILED, BUILD_FAILED, VERIFY_FAILED, int_within
-from navdata.cli_args import fail as _fail
+from navdata.cli.args import ANNOTATION_FAILED, BUILD_FAILED, VERIFY_FAILED, int_within
+from navdata.cli.args import fail as _fail
 from navdata.execution.executors import EXECUTORS, ExecutorUnavailable, make_executor
 from navdata.manifest import VerifyError, summary_table, verify
 from navdata.recipe import RecipeError, load_recipe

@@ -5,7 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from navdata.cli_args import fail
+from navdata.cli.args import fail
 
 
 def run_loop_command(args: argparse.Namespace) -> int:

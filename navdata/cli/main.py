@@ -14,7 +14,7 @@ from pathlib import Path
 
 from tqdm import tqdm
 
-from navdata.cli_args import IO_FAILED, USER_ERROR, int_within, os_error_line
+from navdata.cli.args import IO_FAILED, USER_ERROR, int_within, os_error_line
 
 _positive, _seed, _resolution = int_within(1), int_within(0), int_within(16, 2048)
 
@@ -54,7 +54,7 @@ def _table(rows: list[tuple[str, str]]) -> str:
 
 
 def run_eval(args: argparse.Namespace) -> int:
-    from navdata.cli_train import policy_options
+    from navdata.cli.train import policy_options
     from navdata.fsutil import write_json_atomic
     from sim.evaluate import Evaluator, aggregate, result_records
     from sim.policy import make_policy
@@ -104,12 +104,12 @@ def run_render_scene(args: argparse.Namespace) -> int:
 
 
 def build_parser() -> argparse.ArgumentParser:
-    from navdata.audit_cli import register as register_audit_command
-    from navdata.cli_build import register as register_build_commands
-    from navdata.cli_data import register as register_data_commands
-    from navdata.cli_loop import register as register_loop_command
-    from navdata.cli_train import add_eval_flags, register_checkpoint_policy
-    from navdata.cli_train import register as register_train_command
+    from navdata.cli.audit import register as register_audit_command
+    from navdata.cli.build import register as register_build_commands
+    from navdata.cli.data import register as register_data_commands
+    from navdata.cli.loop import register as register_loop_command
+    from navdata.cli.train import add_eval_flags, register_checkpoint_policy
+    from navdata.cli.train import register as register_train_command
     from sim.mjcf import CAMERA_PRESETS
     from sim.policy import POLICIES
     from sim.records import TASK_SPLITS, TASKS

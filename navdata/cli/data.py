@@ -9,8 +9,8 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from navdata.cli_args import ANNOTATION_FAILED, int_within, positive_float, ratio
-from navdata.cli_args import fail as _fail
+from navdata.cli.args import ANNOTATION_FAILED, int_within, positive_float, ratio
+from navdata.cli.args import fail as _fail
 from navdata.recipe import ThinkSpec, TrajectorySpec
 
 
