@@ -17,7 +17,7 @@ from navdata.manifest import verify
 
 CLI = (
     "import argparse, sys\n"
-    "from navdata.cli_build import register\n"
+    "from navdata.cli.build import register\n"
     "parser = argparse.ArgumentParser(prog='navdata')\n"
     "register(parser.add_subparsers(required=True))\n"
     "args = parser.parse_args(sys.argv[1:])\n"

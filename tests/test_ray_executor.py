@@ -27,9 +27,9 @@ import ray
 from test_build import tiny_recipe, write_tiny_recipe
 
 from annotators.privileged import PrivilegedAnnotator
-from navdata import cli_build
 from navdata.build import BuildFailed, build
-from navdata.cli_args import USER_ERROR
+from navdata.cli import build as cli_build
+from navdata.cli.args import USER_ERROR
 from navdata.execution.executors import Executor, ExecutorUnavailable, LocalProcessExecutor, RayExecutor
 from navdata.execution.units import SimRollouts
 from navdata.manifest import verify

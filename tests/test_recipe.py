@@ -9,7 +9,7 @@ from pathlib import Path
 import pytest
 import yaml
 
-from navdata.cli_build import register
+from navdata.cli.build import register
 from navdata.plan import plan_units, scene_splits
 from navdata.recipe import RecipeError, load_recipe, parse_recipe, recipe_hash, recipe_to_dict
 

@@ -192,6 +192,3 @@ def main(argv: list[str] | None = None) -> int:
         print(f"navdata {args.command}: error: {os_error_line(error)}", file=sys.stderr)
         return IO_FAILED
 
-
-if __name__ == "__main__":
-    sys.exit(main())
