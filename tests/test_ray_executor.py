@@ -29,7 +29,7 @@ from test_build import tiny_recipe, write_tiny_recipe
 from annotators.privileged import PrivilegedAnnotator
 from navdata.build import BuildFailed, build
 from navdata.cli import build as cli_build
-from navdata.cli.args import USER_ERROR
+from navdata.cli.args import BUILD_FAILED, USER_ERROR
 from navdata.execution.executors import Executor, ExecutorUnavailable, LocalProcessExecutor, RayExecutor
 from navdata.execution.units import SimRollouts
 from navdata.manifest import verify
@@ -194,7 +194,7 @@ def test_the_cli_reports_a_failed_unit_in_one_line(
     args = argparse.Namespace(recipe=str(write_tiny_recipe(tmp_path / "tiny.yaml")), out=str(tmp_path / "out"),
                               executor="local", workers=1, ray_address=None, limit_episodes=None,
                               overwrite=False, quiet=True)
-    assert cli_build.run_build(args) == cli_build.BUILD_FAILED
+    assert cli_build.run_build(args) == BUILD_FAILED
     err = capsys.readouterr().err
     assert err.count("\n") == 1 and err.startswith(f"build failed: unit {source.unit_id} raised ValueError: ")
 

@@ -1,10 +1,8 @@
 """The `build` and `verify` subcommands; `register(subparsers)` adds them to the `navdata` CLI.
 
-Errors a user can cause (a bad recipe, a missing file, a refused output directory) print one line on stderr
-and exit with code 2, as does an annotator that cannot work at all (its server unreachable); a build whose
-annotator failures pass the recipe's error budget stops with one line and code 3 (rerun to resume); a unit that
-raised (never retried; its traceback is kept under .work/errors/) or whose workers kept dying stops the build with
-one line and code 4; a verify mismatch exits with code 1.
+Failures become one line and an exit code by the table in `navdata.cli.errors`: a bad recipe or a refused output
+is 2, annotator failures past the error budget 3 (rerun to resume), a unit that raised (its traceback kept under
+.work/errors/) or whose workers kept dying 4, a verify mismatch 1.
 """
 
 from __future__ import annotations
@@ -14,36 +12,24 @@ import dataclasses
 import json
 from pathlib import Path
 
-from annotators import AnnotatorUnavailable, ErrorBudgetExceeded
-from navdata.build import BuildFailed, BuildRefused, build
-from navdata.cli.args import ANNOTATION_FAILED, BUILD_FAILED, VERIFY_FAILED, int_within
+from navdata.build import build
+from navdata.cli.args import VERIFY_FAILED, int_within
 from navdata.cli.args import fail as _fail
-from navdata.execution.executors import EXECUTORS, ExecutorUnavailable, make_executor
-from navdata.manifest import VerifyError, summary_table, verify
-from navdata.recipe import RecipeError, load_recipe
+from navdata.cli.errors import reported
+from navdata.execution.executors import EXECUTORS, make_executor
+from navdata.manifest import summary_table, verify
+from navdata.recipe import load_recipe
 
 
+@reported("build")
 def run_build(args: argparse.Namespace) -> int:
     if args.ray_address is not None and args.executor != "ray":
         return _fail("--ray-address needs --executor ray")
-    try:
-        recipe = load_recipe(args.recipe)
-        if args.limit_episodes is not None:
-            recipe = dataclasses.replace(recipe, limit_episodes=args.limit_episodes)
-        executor = make_executor(args.workers, args.executor, args.ray_address)
-        outcome = build(recipe, Path(args.out), executor=executor, overwrite=args.overwrite, progress=not args.quiet)
-    except RecipeError as error:
-        return _fail(f"recipe error: {error}")
-    except BuildRefused as error:
-        return _fail(f"build refused: {error}")
-    except AnnotatorUnavailable as error:
-        return _fail(f"annotator unavailable: {error}")
-    except ErrorBudgetExceeded as error:
-        return _fail(f"build stopped: {error}", ANNOTATION_FAILED)
-    except ExecutorUnavailable as error:
-        return _fail(f"executor unavailable: {error}")
-    except BuildFailed as error:
-        return _fail(f"build failed: {error}", BUILD_FAILED)
+    recipe = load_recipe(args.recipe)
+    if args.limit_episodes is not None:
+        recipe = dataclasses.replace(recipe, limit_episodes=args.limit_episodes)
+    executor = make_executor(args.workers, args.executor, args.ray_address)
+    outcome = build(recipe, Path(args.out), executor=executor, overwrite=args.overwrite, progress=not args.quiet)
     if outcome.already_complete:
         print(f"{args.out}: already built from this recipe; nothing to do (check it with `navdata verify`).")
     elif outcome.units_resumed:
@@ -52,6 +38,7 @@ def run_build(args: argparse.Namespace) -> int:
     return 0
 
 
+@reported("verify")
 def run_verify(args: argparse.Namespace) -> int:
     from navdata.mix import MIX_FORMAT, verify_mix
 
@@ -62,8 +49,6 @@ def run_verify(args: argparse.Namespace) -> int:
         is_mix = False  # verify names what is wrong with it
     try:
         manifest = verify_mix(out, args.deep) if is_mix else verify(out, args.deep)
-    except VerifyError as error:
-        return _fail(f"verify failed: {error}", VERIFY_FAILED)
     except (KeyError, TypeError) as error:
         return _fail(f"verify failed: manifest.json lacks or mistypes {error}", VERIFY_FAILED)
     data = manifest["dataset"]

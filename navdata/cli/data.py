@@ -1,7 +1,7 @@
 """The `mix` and `ingest-rosbag` subcommands; `register(subparsers)` adds them to the `navdata` CLI.
 
-Errors a user can cause (a bad MIX.yaml, a missing source, an unreadable bag, a refused output directory, an
-annotator that cannot work) print one line on stderr and exit with code 2; nothing complete-looking is left behind.
+Failures become one line and an exit code by the table in `navdata.cli.errors` (a bad MIX.yaml, a missing source,
+an unreadable bag, a refused output, an annotator that cannot work: 2); nothing complete-looking is left behind.
 """
 
 from __future__ import annotations
@@ -9,21 +9,16 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from navdata.cli.args import ANNOTATION_FAILED, int_within, positive_float, ratio
-from navdata.cli.args import fail as _fail
+from navdata.cli.args import int_within, positive_float, ratio
+from navdata.cli.errors import reported
 from navdata.recipe import ThinkSpec, TrajectorySpec
 
 
+@reported("mix", spec="mix")
 def run_mix(args: argparse.Namespace) -> int:
-    from navdata.mix import MixError, load_mix, mix
-    from navdata.recipe import RecipeError
+    from navdata.mix import load_mix, mix
 
-    try:
-        manifest = mix(load_mix(args.mix), Path(args.out), overwrite=args.overwrite).manifest
-    except RecipeError as error:
-        return _fail(f"mix error: {error}")
-    except MixError as error:
-        return _fail(f"mix refused: {error}")
+    manifest = mix(load_mix(args.mix), Path(args.out), overwrite=args.overwrite).manifest
     width = max(len(s["name"]) for s in manifest["sources"])
     for s in manifest["sources"]:
         requested = "" if s["ratio_requested"] is None else f" (asked {s['ratio_requested']:.3f})"
@@ -35,28 +30,21 @@ def run_mix(args: argparse.Namespace) -> int:
     return 0
 
 
+@reported("ingest")
 def run_ingest(args: argparse.Namespace) -> int:
-    from annotators import AnnotatorUnavailable, ErrorBudgetExceeded
     from navdata.manifest import summary_table
-    from navdata.sources.rosbag import DEFAULT_FILTERS, IngestError, IngestOptions, ingest, parse_option_pairs
+    from navdata.sources.rosbag import DEFAULT_FILTERS, IngestOptions, ingest, parse_option_pairs
 
-    try:
-        options = IngestOptions(
-            image_topic=args.image_topic, odom_topic=args.odom_topic, instruction=args.instruction, task=args.task,
-            goal=args.goal, goal_image=Path(args.goal_image) if args.goal_image else None,
-            annotator=args.annotator, annotator_options=parse_option_pairs(args.annotator_option),
-            filters=tuple(args.filter) if args.filter else DEFAULT_FILTERS, name=args.name, seed=args.seed,
-            step_spacing=args.step_spacing, turn_step_deg=args.turn_step_deg, horizon=args.horizon,
-            target_ratio=args.target_ratio, max_side=args.max_side,
-        )
-        manifest = ingest([Path(b) for b in args.bags], Path(args.out), options, overwrite=args.overwrite,
-                          progress=not args.quiet)
-    except IngestError as error:
-        return _fail(f"ingest refused: {error}")
-    except AnnotatorUnavailable as error:
-        return _fail(f"annotator unavailable: {error}")
-    except ErrorBudgetExceeded as error:
-        return _fail(f"ingest stopped: {error}", ANNOTATION_FAILED)
+    options = IngestOptions(
+        image_topic=args.image_topic, odom_topic=args.odom_topic, instruction=args.instruction, task=args.task,
+        goal=args.goal, goal_image=Path(args.goal_image) if args.goal_image else None,
+        annotator=args.annotator, annotator_options=parse_option_pairs(args.annotator_option),
+        filters=tuple(args.filter) if args.filter else DEFAULT_FILTERS, name=args.name, seed=args.seed,
+        step_spacing=args.step_spacing, turn_step_deg=args.turn_step_deg, horizon=args.horizon,
+        target_ratio=args.target_ratio, max_side=args.max_side,
+    )
+    manifest = ingest([Path(b) for b in args.bags], Path(args.out), options, overwrite=args.overwrite,
+                      progress=not args.quiet)
     print(summary_table(manifest))
     return 0
 

@@ -5,20 +5,15 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
-from navdata.cli.args import fail
+from navdata.cli.errors import reported
 
 
+@reported("loop", spec="loop")
 def run_loop_command(args: argparse.Namespace) -> int:
-    from navdata.loop import LoopError, load_loop, run_loop
-    from navdata.recipe import RecipeError
+    from navdata.loop import load_loop, run_loop
 
-    try:
-        spec, recipe = load_loop(args.loop)
-        report = run_loop(spec, recipe, Path(args.out).resolve(), progress=not args.quiet)
-    except RecipeError as error:
-        return fail(f"loop error: {error}")
-    except LoopError as error:
-        return fail(f"loop refused: {error}")
+    spec, recipe = load_loop(args.loop)
+    report = run_loop(spec, recipe, Path(args.out).resolve(), progress=not args.quiet)
     for row in report["rounds"]:
         figures = "  ".join(f"{task} " + " ".join(f"{k}={v:.3f}" for k, v in f.items() if k != "episodes")
                             for task, f in row["eval"].items())
