@@ -3,5 +3,6 @@
 BUILTIN_ANNOTATORS = {
     "openai": "annotators.openai_compat",
     "privileged": "annotators.privileged",
+    "privileged_v2": "annotators.privileged_v2",
     "transformers": "annotators.transformers_local",
 }

@@ -12,6 +12,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from sim.catalog import ROOM_FURNITURE as ROOM_FURNITURE  # object-room priors: the layout's own furniture lists
+
 # re-exported: the manoeuvre vocabulary is part of every annotator's contract
 from sim.geometry import FORWARD as FORWARD
 from sim.geometry import MANOEUVRES as MANOEUVRES

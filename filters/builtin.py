@@ -7,4 +7,5 @@ BUILTIN_FILTERS = {
     "grounding": "filters.rules",
     "goal_consistency": "filters.rules",
     "expert_agreement": "filters.agreement",
+    "consistency": "filters.consistency",
 }

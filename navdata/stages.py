@@ -12,7 +12,7 @@ from collections import Counter
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
 
-from annotators import Annotator
+from annotators import Annotator, annotator_class, annotator_names
 from annotators.parse import parse_response
 from annotators.prompt import MAX_HISTORY_FRAMES
 from annotators.records import AnnotationRequest, expert_manoeuvre
@@ -149,25 +149,37 @@ class FilterBlock:
 
 
 class MemoryBlock:
-    """Kept summaries -> the episode's linguistic memory."""
+    """Kept summaries -> the episode's linguistic memory, as `[step k] summary` entries in step order.
+
+    `by="step"`: the last `max_entries` kept summaries (first in, first out). `by="room"`: one entry per room, the
+    latest kept summary written in it (a revisit replaces the room's entry), so what was found or ruled out in a room
+    stays while the robot is elsewhere; `max_entries` rooms at most, the least recently updated dropped first.
+    """
 
     name = "memory"
+    LAYOUTS = ("step", "room")
 
-    def __init__(self, max_entries: int) -> None:
-        self.max_entries = max_entries
+    def __init__(self, max_entries: int, by: str = "step") -> None:
+        if by not in self.LAYOUTS:
+            raise ValueError(f"memory: by must be one of {self.LAYOUTS}, not {by!r}")
+        self.max_entries, self.by = max_entries, by
         self.counters = Counters()
-        self._entries: dict[str, list[tuple[int, str]]] = {}
+        self._entries: dict[str, list[tuple[int, str, str]]] = {}
 
     def run(self, annotations: Iterable[Annotation]) -> Iterator[Annotation]:
         for annotation in annotations:
             request = annotation.request
-            self._entries.setdefault(request.episode_id, []).append((request.step, annotation.parsed.summary or ""))
+            self._entries.setdefault(request.episode_id, []).append(
+                (request.step, request.facts.room_id, annotation.parsed.summary or ""))
             self.counters.forward()
             yield annotation
 
     def memory_before(self, episode_id: str, step: int) -> str:
-        earlier = [(k, text) for k, text in self._entries.get(episode_id, []) if k < step][-self.max_entries :]
-        return " ".join(f"[step {k}] {text}" for k, text in earlier)
+        earlier = [e for e in self._entries.get(episode_id, []) if e[0] < step]
+        if self.by == "room":
+            latest = {room: (k, room, text) for k, room, text in earlier}  # later summaries replace earlier ones
+            earlier = sorted(latest.values())
+        return " ".join(f"[step {k}] {text}" for k, _, text in earlier[-self.max_entries :])
 
     def forget(self, episode_id: str) -> None:
         self._entries.pop(episode_id, None)
@@ -181,6 +193,13 @@ def _categories_seen_before(episode: Episode) -> list[tuple[str, ...]]:
         prefixes.append(tuple(seen))
         seen.update(dict.fromkeys(v.category for v in step.facts.visible))
     return prefixes
+
+
+def memory_layout(annotator: Annotator) -> str:
+    """An annotator class whose summaries each describe one room (privileged_v2) declares `memory_by = "room"`;
+    looked up by the identity's registered name, so a pooled or cached annotator keeps its layout."""
+    name = annotator.identity.name
+    return getattr(annotator_class(name), "memory_by", "step") if name in annotator_names() else "step"
 
 
 def request_seed(seed: int, sample_id: str) -> int:
@@ -205,7 +224,7 @@ class Labeling:
     ) -> None:
         self.annotation = AnnotationBlock(annotator)
         self.filters = [FilterBlock(f, self._drop) for f in filters]
-        self.memory = MemoryBlock(memory_entries)
+        self.memory = MemoryBlock(memory_entries, memory_layout(annotator))
         self.window, self.seed, self.on_drop = window, seed, on_drop
         self.label = annotator.identity.label
         self._dropped: dict[str, Verdict] = {}

@@ -1,0 +1,148 @@
+"""Figures that tell whether reasoning teaches or templates: sentence skeletons, size-matched distinct-n, the
+paper's four parts, and self-contradictions. They read only the text and the row (never the annotator's facts), so
+they judge any annotator alike.
+"""
+
+from __future__ import annotations
+
+import re
+from collections import Counter
+from collections.abc import Iterable, Sequence
+from pathlib import Path
+from typing import Any
+
+from annotators.records import OBJECT_VOCABULARY
+from filters.consistency import contradictions
+
+SIZE_MATCHED_WORDS = 8710  # the issue's count: the first 8,710 words of reasoning
+REFERENCE_TEXT = Path(__file__).resolve().parents[2] / "README.md"  # plain technical prose, for scale
+_TOKEN = re.compile(r"[a-z0-9]+(?:'[a-z]+)?")
+_SENTENCE = re.compile(r"(?<=[.!?])\s+")
+_COLOURS = ("red", "blue", "green", "yellow", "white", "black", "gray", "grey", "orange", "purple", "pink", "brown",
+            "beige", "teal", "navy", "cream", "olive")
+_ROOMS = ("living room", "kitchen", "bedroom", "bathroom", "office", "corridor", "hallway", "room")
+_PLACEHOLDERS = (
+    (re.compile(r"\b\d+(?:\.\d+)?\b"), "NUM"),
+    (re.compile(r"\b(?:" + "|".join(sorted(map(re.escape, OBJECT_VOCABULARY), key=len, reverse=True))
+                + r")(?:e?s)?\b"), "OBJ"),
+    (re.compile(r"\b(?:" + "|".join(_ROOMS) + r")s?(?: NUM)?\b"), "ROOM"),
+    (re.compile(r"\b(?:" + "|".join(_COLOURS) + r")\b"), "COLOUR"),
+    (re.compile(r"\b(?:on the left|on the right|on my left|on my right|to my left|to my right|ahead)\b"), "SIDE"),
+    # a list of described things is one slot, however long: "a COLOUR OBJ SIDE, a OBJ and a COLOUR OBJ" -> THINGS
+    (re.compile(r"\b(?:an?|the) (?:COLOUR )?(?:OBJ|person)(?: in (?:COLOUR ?)+)?(?: SIDE)?(?: in the ROOM)?"), "THING"),
+    (re.compile(r"THING(?:(?:, | and |, and )THING)+"), "THINGS"),
+)
+
+
+def words(text: str) -> list[str]:
+    return _TOKEN.findall(text.lower())
+
+
+def sentences(text: str) -> list[str]:
+    return [s for s in _SENTENCE.split(text.strip()) if s]
+
+
+def skeleton(sentence: str) -> str:
+    """A sentence with its numbers, objects, rooms and colours replaced by placeholders (what a template fixes)."""
+    out = " ".join(sentence.lower().split())
+    for pattern, name in _PLACEHOLDERS:
+        out = pattern.sub(name, out)
+    return out
+
+
+def skeleton_figures(texts: Iterable[str], top: int = 20) -> dict[str, Any]:
+    """How many sentence skeletons the texts use, and the share of sentences the `top` most common cover."""
+    counts = Counter(skeleton(s) for t in texts for s in sentences(t))
+    total = sum(counts.values())
+    most = counts.most_common(top)
+    return {"sentences": total, "skeletons": len(counts),
+            "top_share": sum(n for _, n in most) / total if total else 0.0,
+            "top": [[s, n] for s, n in most[:10]]}
+
+
+def size_matched_distinct(texts: Iterable[str], n_words: int = SIZE_MATCHED_WORDS) -> dict[str, Any]:
+    """Distinct-1/2/3 over the first `n_words` words (texts in order, n-grams within a text): distinct-n falls with
+    corpus size, so only figures over the same word count compare."""
+    grams: dict[int, Counter[tuple[str, ...]]] = {n: Counter() for n in (1, 2, 3)}
+    used = 0
+    for text in texts:
+        tokens = words(text)[: n_words - used]
+        used += len(tokens)
+        for n, counter in grams.items():
+            counter.update(tuple(tokens[i : i + n]) for i in range(len(tokens) - n + 1))
+        if used >= n_words:
+            break
+    return {"words": used, **{f"distinct_{n}": (len(c) / sum(c.values()) if c else 0.0) for n, c in grams.items()}}
+
+
+def reference_distinct(n_words: int = SIZE_MATCHED_WORDS) -> dict[str, Any]:
+    """The same figure for plain prose (the project README), as a yardstick; its word count is stated."""
+    text = REFERENCE_TEXT.read_text() if REFERENCE_TEXT.is_file() else ""
+    return {"source": REFERENCE_TEXT.name, **size_matched_distinct(
+        [re.sub(r"`[^`]*`|[#|*\-]", " ", p) for p in text.split("\n\n")], n_words)}
+
+
+# --- the paper's four parts ------------------------------------------------------------------------------------
+_PERCEPTION = re.compile(r"\b(see|seen|view|frame|sight|visible|notice|spot|in front of me|ahead of me|"
+                         r"on my (left|right)|shows?)\b")
+_DECOMPOSITION = re.compile(r"\b(usually|often|typically|tends? to|likely|most homes|first\b.*\bthen|subgoal|"
+                            r"plan|step one|two (parts|things)|all that is left|search is over|once i|any room|"
+                            r"no telling)\b")
+_VISITED = re.compile(r"\b(already|searched|checked|ruled out|visited|been (in|through)|not (yet )?(searched|"
+                      r"checked|visited|been)|unexplored|haven't|have not (looked|searched|been|checked)|"
+                      r"still open|came (in|through|here)|passed through|been in|been anywhere|where i started|"
+                      r"left behind)\b")
+_ACTION_GROUND = re.compile(r"\b(door(way)?s?|exit|goal|target|person|photo|" + "|".join(_ROOMS) + "|"
+                            + "|".join(sorted(map(re.escape, OBJECT_VOCABULARY), key=len, reverse=True))
+                            + r")\b")
+_DECISION = re.compile(r"decision\s*:", re.IGNORECASE)
+
+
+def four_parts(text: str) -> dict[str, bool]:
+    """Which of perception, task decomposition, visited-location assessment and a scene-tied next action a text
+    has. The action counts only when the sentence just before "Decision:" refers to the scene (a room, object,
+    doorway, goal or target), not a reason that fits any step ("The path continues straight ahead.")."""
+    low = text.lower()
+    return {"perception": bool(_PERCEPTION.search(low)), "decomposition": bool(_DECOMPOSITION.search(low)),
+            "visited": bool(_VISITED.search(low)), "action": bool(_ACTION_GROUND.search(_action_reason(text)))}
+
+
+def _action_reason(text: str) -> str:
+    """The reason given for the decision: on the decision line after the manoeuvre ("Decision: turn left, toward
+    the kitchen."), else the sentence just before that line."""
+    parts = sentences(text)
+    at = next((i for i in range(len(parts) - 1, -1, -1) if _DECISION.search(parts[i])), None)
+    if at is None:
+        return ""
+    _, _, after = _DECISION.split(parts[at], 1)[1].partition(",")
+    return (after or (parts[at - 1] if at else "")).lower()
+
+
+
+
+def applicable_parts(row: dict[str, Any]) -> tuple[str, ...]:
+    """Where each part applies: visited rooms only once the episode has memory, and not while tracking."""
+    parts = ["perception", "decomposition", "action"]
+    if row["task"] != "track" and row.get("memory"):
+        parts.append("visited")
+    return tuple(parts)
+
+
+def coverage(items: Sequence[tuple[str, dict[str, Any]]]) -> dict[str, dict[str, Any]]:
+    """For (think text, row) pairs: per part, the share of think steps where it applies that have it."""
+    have: Counter[str] = Counter()
+    apply: Counter[str] = Counter()
+    for text, row in items:
+        found = four_parts(text)
+        for part in applicable_parts(row):
+            apply[part] += 1
+            have[part] += found[part]
+    return {p: {"applies": apply[p], "present": have[p], "rate": have[p] / apply[p] if apply[p] else None}
+            for p in ("perception", "decomposition", "visited", "action")}
+
+
+# --- contradictions --------------------------------------------------------------------------------------------
+def contradiction_figures(items: Sequence[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
+    """Counts of the `consistency` filter's text rules over (think text, row) pairs (rows give stop and task)."""
+    found = [contradictions(text, row["stop"], row["task"]) for text, row in items]
+    return {"texts": len(items), "with_any": sum(bool(f) for f in found), **Counter(c for f in found for c in f)}
