@@ -70,6 +70,7 @@ class EvalSpec:
 @dataclass(frozen=True)
 class PostTrainSpec:
     steps_per_round: int = 100
+    episodes_per_source: int = 0  # a seeded subset of each dataset's train episodes (0: all), as train_episodes
     rl_lambda: float = 0.0  # the paper's RL weight (0.01); the PPO term is not built yet, so only 0 is accepted
 
     def __post_init__(self) -> None:
@@ -214,13 +215,15 @@ def _prepare_run(run: Path, parent: Path) -> None:
     staging.replace(run)
 
 
-def post_train(parent: Path, data: list[str], run: Path, steps: int, progress: bool) -> Path:
+def post_train(parent: Path, data: list[str], run: Path, spec: PostTrainSpec, progress: bool) -> Path:
+    """SFT from `parent` (weights, optimiser, schedule, tokenizer) for `spec.steps_per_round` more steps."""
     from trainers.config import from_dict
     from trainers.train import train
 
     meta = json.loads((parent / "config.json").read_text())
     cfg = from_dict(meta["train_config"])
-    cfg = type(cfg)(**{**cfg.__dict__, "max_steps": int(meta["step"]) + steps, "time_budget_min": 0.0})
+    cfg = type(cfg)(**{**cfg.__dict__, "max_steps": int(meta["step"]) + spec.steps_per_round,
+                       "time_budget_min": 0.0, "train_episodes": spec.episodes_per_source})
     _prepare_run(run, parent)
     train(cfg, data, run, progress=progress)
     return (run / "checkpoints" / "last").resolve()
@@ -297,7 +300,7 @@ def _round(spec: LoopSpec, recipe: Any, checkpoint: Path, folder: Path, r: int, 
         write_json_atomic(folder / "collected.json", collected)
     kept = collected["kept_episodes"]
     data = [*spec.data, *buffers, *([str(collected_dir)] if kept else [])]
-    new_checkpoint = post_train(checkpoint, data, folder / "train", spec.train.steps_per_round, progress)
+    new_checkpoint = post_train(checkpoint, data, folder / "train", spec.train, progress)
     summary = {"round": r, "checkpoint": str(new_checkpoint), "parent_checkpoint": str(checkpoint),
                "eval": evaluation["figures"],
                "collected": collected,
