@@ -184,6 +184,7 @@ def prepare(cfg: TrainConfig, data: Sequence[str | Path], run: Path, rank: int =
             progress: bool = True) -> Prepared:
     """Sources, tokenizer (made once per run), the seeded model and, for frozen encoders, the feature cache."""
     main = rank == 0
+    _barrier(world)  # rank 0 has claimed the output folder before any rank writes in it
     run.mkdir(parents=True, exist_ok=True)
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)

@@ -7,6 +7,7 @@ trainer is imported only when such a policy is built); `add_eval_flags` / `polic
 from __future__ import annotations
 
 import argparse
+import os
 from pathlib import Path
 from typing import Any
 
@@ -25,6 +26,9 @@ def run_train(args: argparse.Namespace) -> int:
     cfg = load_config(args.config, args.preset, overrides)  # a bad config: ValueError, one line, exit 2
     for d in args.data:  # before the output is claimed: bad data leaves nothing behind
         read_manifest(d)
+    if int(os.environ.get("RANK", "0")) != 0:  # under torchrun rank 0 claims the output; the others wait for it
+        train(cfg, args.data, args.out, progress=False)
+        return 0
     try:
         owned = claim_output(Path(args.out), "train", subfolders=("checkpoints", "features"))
     except OutputRefused as error:
