@@ -19,6 +19,7 @@ room by identity and says what was found or ruled out there and which exits are 
 from __future__ import annotations
 
 import random
+import re
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -40,7 +41,32 @@ from annotators.records import (
 )
 from sim.records import VisibleInstance
 
+_ALTERNATIVES = re.compile(r"\[([^\[\]]*)\]")  # "[a|b|]" in a clause: one of a, b or nothing, seeded
+# openers that may lead a sentence, so that no clause always starts the same way
+_LEADS = ("Right now", "At the moment", "From where I am", "In this frame", "As I look around", "For now",
+          "At this point", "From this spot", "Just now", "In the current view", "As things stand", "Taking stock",
+          "Checking again", "On balance", "Seen from here", "At a glance", "So far", "To be sure", "Meanwhile",
+          "This time")
+# phrase-level variants applied across a text, each occurrence drawn on its own: contractions and synonyms
+_VARIANTS = (
+    (re.compile(r"\bI am\b"), ("I am", "I'm")),
+    (re.compile(r"\bI have (?=(been|not|already|searched|checked|lost|found|seen|passed)\b)"), ("I have ", "I've ")),
+    (re.compile(r"\bhave not\b"), ("have not", "haven't")),
+    (re.compile(r"\bis not\b"), ("is not", "isn't")),
+    (re.compile(r"\bcannot\b"), ("cannot", "can't")),
+    (re.compile(r"\bbecause\b"), ("because", "since", "as")),
+    (re.compile(r", to (?=[a-z])"), (", to ", ", so as to ", ", in order to ")),
+    (re.compile(r"\bthe way\b"), ("the way", "the route", "the path")),
+    (re.compile(r"\babout\b"), ("about", "around", "roughly")),
+)
+_TRACK_VARIANTS = ((re.compile(r"\bthe target\b"), ("the target", "my target", "the person I follow")),)
 LIKELY_PRIOR = 0.5  # a room type "usually" holds a category when its furniture list gives it at least this chance
+# the words a category goes by (each one the grounding vocabulary maps back to the category)
+_NOUNS = {"sofa": ("sofa", "couch"), "tv_monitor": ("TV", "television", "tv monitor", "monitor"),
+          "refrigerator": ("fridge", "refrigerator"), "bookshelf": ("bookshelf", "bookcase", "shelf"),
+          "plant": ("plant", "potted plant", "houseplant"), "trash_bin": ("trash bin", "waste bin", "garbage can"),
+          "washing_machine": ("washing machine", "washer"), "lamp": ("lamp", "floor lamp"),
+          "microwave": ("microwave", "microwave oven"), "sink": ("sink", "washbasin")}
 
 
 def room_label(room_id: str) -> str:
@@ -67,10 +93,33 @@ class _Writer:
         self.goal_seen = [v for v in ranked if v.instance_id in goal_ids]
         self.others = [v for v in ranked if v.instance_id not in goal_ids][:max_objects]
         self.here = self.f.room_id
-        self.cat = category_phrase(request.goal_category)
+        self.known = {*self.f.rooms_visited, *self.f.rooms_ruled_out, self.f.next_room, self.here,
+                      *(e.split(">", 1)[1] for e in self.f.exits_open)} - {""}
+
+    @property
+    def cat(self) -> str:
+        """The goal's category in one of its words."""
+        return self.noun(self.r.goal_category)
+
+    def noun(self, category: str) -> str:
+        return self.rng.choice(_NOUNS.get(category, (category_phrase(category),)))
 
     def pick(self, *options: str) -> str:
-        return self.rng.choice(options)
+        """One of `options`, with its "[a|b]" alternatives resolved."""
+        return _ALTERNATIVES.sub(lambda m: self.rng.choice(m.group(1).split("|")), self.rng.choice(options))
+
+    def vary(self, text: str) -> str:
+        """Contractions and synonyms, drawn per occurrence."""
+        for pattern, options in _VARIANTS + (_TRACK_VARIANTS if self.tracking else ()):
+            text = pattern.sub(lambda _m, o=options: self.rng.choice(o), text)
+        return text
+
+    def lead(self, sentence: str, chance: float = 0.4) -> str:
+        """Sometimes put an opener in front of a sentence."""
+        if not sentence or not self.maybe(chance):
+            return sentence
+        first, _, rest = sentence.partition(" ")
+        return f"{self.rng.choice(_LEADS)}, {first if first in ('I', 'I,') else first.lower()} {rest}".rstrip()
 
     def maybe(self, chance: float = 0.5) -> bool:
         return self.rng.random() < chance
@@ -78,29 +127,47 @@ class _Writer:
     # --- small phrases ------------------------------------------------------------------------------------------
     def side(self, v: VisibleInstance) -> str:
         if v.bearing_deg > 45:
-            return self.pick("far to my left", "well off to the left", "at the left edge of the view")
+            return self.pick("far to my left", "[well|way] off to the left",
+                             "at the left edge of the [view|frame|image]",
+                             "[near|close to] the left edge", "[out|over] on the far left")
         if v.bearing_deg > 20:
-            return self.pick("on my left", "to the left", "left of centre", "a little to my left")
+            return self.pick("on my left", "to the left", "left of [centre|the middle]",
+                             "[a little|slightly|a bit] to my left",
+                             "[over|off] to the left", "on the left side [of the view|]")
         if v.bearing_deg < -45:
-            return self.pick("far to my right", "well off to the right", "at the right edge of the view")
+            return self.pick("far to my right", "[well|way] off to the right",
+                             "at the right edge of the [view|frame|image]", "[near|close to] the right edge",
+                             "[out|over] on the far right")
         if v.bearing_deg < -20:
-            return self.pick("on my right", "to the right", "right of centre", "a little to my right")
-        return self.pick("straight ahead", "ahead of me", "in front of me", "dead ahead", "in the middle of the view")
+            return self.pick("on my right", "to the right", "right of [centre|the middle]",
+                             "[a little|slightly|a bit] to my right", "[over|off] to the right",
+                             "on the right side [of the view|]")
+        return self.pick("straight ahead", "ahead of me", "[right|just] in front of me", "dead ahead",
+                         "in the middle of the [view|frame|picture]", "[roughly|more or less] straight on",
+                         "[near|at] the centre of the [view|frame]")
 
     def dist(self, d: float) -> str:
         if d < 1.5:
-            return self.pick(f"only {d:.1f} m away", f"within {d:.1f} m", f"close by, {d:.1f} m off",
-                             f"{d:.1f} m from me")
-        return self.pick(f"about {d:.1f} m away", f"some {d:.1f} m off", f"{d:.1f} m from me",
-                         f"roughly {d:.0f} m away")
+            return self.pick(f"only {d:.1f} m away", f"within {d:.1f} m [of me|]", f"close by, {d:.1f} m off",
+                             f"{d:.1f} m from me", f"[barely|just] {d:.1f} [m|metres] away",
+                             f"[no more than|under] {d + 0.1:.1f} m [off|away]")
+        return self.pick(f"about {d:.1f} m away", f"some {d:.1f} [m|metres] off", f"{d:.1f} m from me",
+                         f"roughly {d:.0f} [m|metres] away", f"[a good|an estimated] {d:.1f} m [off|away]",
+                         f"at [about|around] {d:.1f} m", f"[nearly|almost] {d + 0.2:.0f} m [off|away]")
 
     def thing(self, v: VisibleInstance) -> str:
         if v.category == "person":
             return f"a person in {v.outfit or v.color}" if v.outfit or v.color else "a person"
-        return _article(f"{v.color} {category_phrase(v.category)}" if v.color else category_phrase(v.category))
+        return _article(f"{v.color} {self.noun(v.category)}" if v.color else self.noun(v.category))
 
     def room(self, room_id: str) -> str:
-        return room_label(room_id) if room_id else "this passage"
+        """A room by identity, or by its type alone when no other known room has that type."""
+        if not room_id:
+            return "this passage"
+        kind = room_id.rpartition("_")[0]
+        if sum(k.rpartition("_")[0] == kind for k in self.known) == 1 and self.maybe():
+            return f"the {kind.replace('_', ' ')}"
+        return room_label(room_id)
 
     # --- 1. perception ------------------------------------------------------------------------------------------
     def perception(self) -> list[str]:
@@ -108,53 +175,71 @@ class _Writer:
         if self.goal_seen:
             out.append(self._goal_in_view(self.goal_seen[0]))
         elif self.tracking:
-            out.append(self.pick("The person I follow is not in this frame right now.",
-                                 "I have lost sight of the target for the moment.",
-                                 "No sign of the target in the current view."))
+            out.append(self.pick("The person I follow is not in [this frame|the view] [right now|at the moment|].",
+                                 "I have lost sight of [the target|the person I follow|them] [for now|].",
+                                 "[No sign of|I cannot see] the target in the [current|present] [view|frame].",
+                                 "The target has [dropped|slipped|gone] out of [view|sight|frame]."))
         inside = [v for v in self.others if v.room_id == self.here]
         beyond = [v for v in self.others if v.room_id and v.room_id != self.here]
-        stand = self.pick("I am standing in {room}.", "My position is in {room}.", "According to the floor plan, "
-                          "I am in {room}.", "I am inside {room}.", "Where I stand is {room}.")
-        out.append(stand.format(room=self.room(self.here)))
+        stand = self.pick("I am [standing|stood|positioned] in {room}.", "My position is [in|inside] {room}.",
+                          "[According to|Going by|By] the floor plan, I am in {room}.", "I am [inside|within] {room}.",
+                          "Where I stand is {room}.", "{Room} is [where I am|the room I am in|my current room].",
+                          "I [find myself|am now|am currently] in {room}.")
+        out.append(self.lead(stand.format(room=self.room(self.here), Room=self.room(self.here))))
         if inside:
-            listing = _join([f"{self.thing(v)} {self.side(v)}" for v in inside])
-            out.append(self.pick("Around me I can see {x}.", "The view here shows {x}.", "In this room I notice {x}.",
-                                 "I spot {x}.", "Visible in the frame: {x}.").format(x=listing))
+            listing = _join([f"{self.thing(v)} {self.side(v)}" + (f", {self.dist(v.distance)}," if self.maybe(0.4)
+                                                                    else "") for v in inside]).rstrip(",")
+            out.append(self.lead(self.pick(
+                "Around me I [can see|see|notice] {x}.", "The [view|frame|picture] [here|now|] shows {x}.",
+                "In this room I [notice|spot|make out|pick out] {x}.", "I [spot|see|notice|can make out] {x}.",
+                "Visible [in the frame|from here|right now]: {x}.", "There is {x} [in view|in sight|here].",
+                "My [camera|view] [picks up|takes in|shows] {x}.").format(x=listing)))
             here_type = self.f.room_type.replace("_", " ")
             fits = [v for v in inside if here_type in likely_rooms(v.category)]
             if fits and self.maybe(0.6):
-                out.append(self.pick("The {o} fits a {t}.", "A {o} is what a {t} usually has.",
-                                     "That {o} matches the room being a {t}.").format(
-                    o=category_phrase(fits[0].category), t=here_type))
+                out.append(self.pick("The {o} [fits|suits|goes with] a {t}.",
+                                     "A {o} is what a {t} [usually|typically|often] has.",
+                                     "That {o} [matches|agrees with|is consistent with] the room being a {t}.",
+                                     "[Seeing|With] the {o}, a {t} makes sense.").format(
+                    o=self.noun(fits[0].category), t=here_type))
         if beyond:
             rooms = dict.fromkeys(v.room_id for v in beyond)
             for room_id in rooms:
                 things = _join([self.thing(v) for v in beyond if v.room_id == room_id])
-                out.append(self.pick("Through the doorway I can see into {room}: {x}.",
+                out.append(self.pick("Through the [doorway|door|opening] I can see into {room}: {x}.",
                                      "Beyond this room, in {room}, there is {x}.",
-                                     "Past the door, {x} stands in {room}, not in the room I am in.",
-                                     "Further off, in {room}, I make out {x}.").format(
+                                     "Past the [door|doorway|opening], {x} [stands|sits] in {room}, not in [the room "
+                                     "I am in|my room|this room].",
+                                     "Further off, in {room}, I [make out|can see|notice] {x}.",
+                                     "{X} [is|stands] [over|off] in {room}, [seen|visible] through the [door|doorway]."
+                                     ).format(X=things[0].upper() + things[1:],
                     room=self.room(room_id), x=things))
         relation = self._relation()
         if relation:
             out.append(relation)
         if not self.f.visible:
-            out.append(self.pick("The frame holds only walls and floor.", "There is no furniture in this view.",
-                                 "I see bare walls and floor from here.", "Nothing of note is in view."))
+            out.append(self.lead(self.pick(
+                "The [frame|view|image] holds only walls and floor.", "There is no furniture in this [view|frame].",
+                "I see bare walls and floor [from here|in front of me|].", "Nothing of note is in view [here|now|].",
+                "[All I see is|The camera shows] bare walls and floor.")))
         return out
 
     def _goal_in_view(self, v: VisibleInstance) -> str:
         if self.tracking:
-            line = self.pick("The target, {x}, is {side}, {d}.", "I can see the person I follow, {x}, {side}, {d}.",
-                             "My target is in view {side}: {x}, {d}.")
+            line = self.pick("The target, {x}, is {side}, {d}.",
+                             "I [can see|have|spot] the person I follow, {x}, {side}, {d}.",
+                             "My target is in [view|sight] {side}: {x}, {d}.",
+                             "[There is|I see] {x} {side}, {d}, [the person I am following|my target|whom I follow].")
         elif self.r.task == "imagenav":
-            line = self.pick("{X} is {side}, {d}, and it matches the object in the goal photo.",
-                             "The goal photo shows {a}, and {x} {side}, {d}, looks like that same view.",
-                             "I recognise the place in the photo: {x} {side}, {d}.")
+            line = self.pick("{X} is {side}, {d}, and it [matches|fits] the object in the goal photo.",
+                             "The goal photo shows {a}, and {x} {side}, {d}, looks like that [same|very] view.",
+                             "I [recognise|know] the place in the photo: {x} {side}, {d}.",
+                             "[This|The view] matches the photo: {x} {side}, {d}.")
         else:
-            line = self.pick("The goal is in view: {x} {side}, {d}.", "There it is, {x} {side}, {d}.",
-                             "I can see {x} {side}, {d}, which is what I am looking for.",
-                             "{X}, {d} and {side}, is the goal.")
+            line = self.pick("The goal is in [view|sight]: {x} {side}, {d}.", "There it is, {x} {side}, {d}.",
+                             "I [can see|spot|have found] {x} {side}, {d}, [which is|exactly] what I am [looking|"
+                             "searching] for.", "{X}, {d} and {side}, is the goal.",
+                             "[Finally|At last|Good], {x} {side}, {d}.")
         x = self.thing(v)
         return line.format(x=x, X=x[0].upper() + x[1:], side=self.side(v), d=self.dist(v.distance),
                            a=_article(self.cat))
@@ -165,17 +250,23 @@ class _Writer:
         if len(shown) < 2 or not self.maybe(0.7):
             return ""
         a, b = shown[0], shown[1]
-        what_a, what_b = category_phrase(a.category), category_phrase(b.category)
+        what_a, what_b = self.noun(a.category), self.noun(b.category)
         if abs(a.distance - b.distance) > 0.8:
             near, far = (a, b) if a.distance < b.distance else (b, a)
-            return self.pick("The {f} is further back than the {n}.", "Behind the {n} I can make out the {f}.",
-                             "The {n} is nearer to me than the {f}.").format(
-                n=category_phrase(near.category), f=category_phrase(far.category))
+            return self.pick("The {f} is [further|farther] back than the {n}.",
+                             "The {f} is {gap:.1f} m [further|farther] [back|away] than the {n}.",
+                             "[About|Some] {gap:.1f} m [beyond|behind] the {n} [stands|is] the {f}.",
+                             "Behind the {n} I [can make out|see|notice] the {f}.",
+                             "The {n} is [nearer to me|closer] than the {f}.",
+                             "The {f} [stands|sits] [beyond|past] the {n}.").format(
+                n=self.noun(near.category), f=self.noun(far.category), gap=far.distance - near.distance)
         if abs(a.bearing_deg - b.bearing_deg) > 10:
             left, right = (what_a, what_b) if a.bearing_deg > b.bearing_deg else (what_b, what_a)
-            return self.pick("The {l} is to the left of the {r}.", "The {r} stands to the right of the {l}.",
-                             "From left to right: the {l}, then the {r}.").format(l=left, r=right)
-        return self.pick("The {a} and the {b} stand side by side.", "The {a} is right next to the {b}.").format(
+            return self.pick("The {l} is [to the left of|left of] the {r}.",
+                             "The {r} [stands|sits|is] to the right of the {l}.",
+                             "From left to right [I see|there is|]: the {l}, then the {r}.").format(l=left, r=right)
+        return self.pick("The {a} and the {b} [stand|sit] side by side.",
+                         "The {a} is [right|just] next to the {b}.").format(
             a=what_a, b=what_b)
 
     # --- task-specific checks -----------------------------------------------------------------------------------
@@ -195,7 +286,7 @@ class _Writer:
         if same:
             out.append(self.pick("{x} {side} is the same kind of object, but not the view in the photo.",
                                  "{x} is here too, yet it is not the one the photo was taken of.").format(
-                x=self.thing(same[0]).capitalize(), side=self.side(same[0])))
+                x=self.thing(same[0]), side=self.side(same[0])))
         elif not self.goal_seen:
             out.append(self.pick("Nothing here looks like the photo yet.", "This view does not match the photo.",
                                  "No {c} like the one in the photo is in sight.").format(c=self.cat))
@@ -205,7 +296,7 @@ class _Writer:
         related = sorted(named_categories(self.r.goal_description) - {self.r.goal_category})
         if not related:
             return []
-        rel = category_phrase(related[0])
+        rel = self.noun(related[0])
         near_rel = any(v.category == related[0] for v in self.f.visible)
         wrong = [v for v in self.others if v.category == self.r.goal_category]
         out = []
@@ -218,7 +309,7 @@ class _Writer:
         if wrong:
             out.append(self.pick("{x} {side} is not by the {r}, so it is not the one I want.",
                                  "{x} is in view, but it does not fit the description with the {r}.").format(
-                x=self.thing(wrong[0]).capitalize(), side=self.side(wrong[0]), r=rel))
+                x=self.thing(wrong[0]), side=self.side(wrong[0]), r=rel))
         return out
 
     def _lookalikes(self) -> list[str]:
@@ -238,39 +329,54 @@ class _Writer:
     # --- 2. task decomposition ----------------------------------------------------------------------------------
     def decomposition(self) -> list[str]:
         if self.tracking:
-            line = self.pick("My job has two parts: keep the target in view and stay about two metres behind.",
-                             "The plan is simple: keep the target in view, follow its route, and wait when it waits.",
-                             "Following means two things here: keep the target in view and never crowd them.")
+            line = self.pick("[My job|The task|What I must do] [has|comes in] two parts: [keep|hold] the target in "
+                             "[view|sight] and [stay|remain|keep] about two metres [behind|back].",
+                             "The plan is [simple|clear]: keep the target in [view|sight], follow [its|their] route, "
+                             "and wait when [it waits|they wait|they pause].",
+                             "Following means two things [here|]: keep the target in view and never [crowd|"
+                             "bump into] them.", "[My plan|The plan] is to [hang back|stay] [about|some] two metres "
+                             "behind and keep the target [centred|in view].")
             if self.f.distractor_distance < 3.0 and self.maybe(0.7):
-                line += self.pick(" Look-alikes are near, so I check the clothes before I move.",
+                line += self.pick(" Look-alikes are [near|close|about], so I check the clothes before I move.",
                                   " With look-alikes around, the trousers are what I go by.")
             return [line]
         if self.goal_seen:
-            return [self.pick("All that is left is to close the distance and stop near it.",
-                              "The search is over; now I only approach and stop within reach.",
-                              "Once I am within reach of it, the task is finished.")]
+            return [self.pick("All that is left is to close the distance [and end beside it|to it|].",
+                              "The search is over; [now|from here] I [only|just] approach [it|] [until it is within "
+                              "reach|to within a metre|].",
+                              "Once I am within reach of [it|the {c}], the task is finished.",
+                              "[My plan|The plan] [now|from here] is [simple|short]: approach the {c}.").format(
+                c=self.cat)]
         rooms = likely_rooms(self.r.goal_category)
         here_type = self.f.room_type.replace("_", " ")
         if not rooms:
             return [self.pick("A {c} could be in any room, so I check the rooms one by one.",
-                              "There is no telling which room holds a {c}, so I go through them in turn.").format(
+                              "There is no telling which room holds a {c}, so I go through them [in turn|one by one]."
+                              ).format(
                 c=self.cat)]
-        prior = self.pick("A {c} is usually found in {a}.", "{C}s tend to be in {a}.",
-                          "Most homes keep a {c} in {a}.").format(
-            c=self.cat, C=self.cat.capitalize(), a=_join([_article(t) for t in rooms[:2]]))
+        prior = self.pick("A {c} is [usually|typically|most often] found in {a}.", "{C} tends to be in {a}.",
+                          "Most homes [keep|have|put] a {c} in {a}.", "[In most homes|Usually], the {c} is in {a}.",
+                          "The likeliest place for a {c} is {a}.").format(
+            c=self.cat, C=_article(self.cat), a=" or ".join(_article(t) for t in rooms[: self.rng.randint(1, 2)]))
         if here_type in rooms:
-            follow = self.pick(" This is {a}, so it is worth looking around here first.",
-                               " I am in {a}, so this room is a good place to search.").format(a=_article(here_type))
+            follow = self.pick(" This is {a}, so it is worth [looking|searching] around here first.",
+                               " I am in {a}, so this room is a [good|sensible|promising] place to [search|look].",
+                               " [And|] {A} is [exactly|just] where I am.").format(
+                a=_article(here_type), A=_article(here_type))
         else:
-            follow = self.pick(" This is {a}, so I should move on.",
-                               " {A} is an unlikely place for it, so I plan to leave.").format(
-                a=_article(here_type), A=_article(here_type).capitalize())
+            follow = self.pick(" This is {a}, so I should [move on|leave|look elsewhere].",
+                               " {A} is an unlikely place for it, so I [plan|mean|intend] to leave.",
+                               " [Here|This room] is {a}, [not a good bet|a poor bet|unlikely], so I [move|go] on."
+                               ).format(
+                a=_article(here_type), A=_article(here_type))
         out = [prior + follow]
         target_room = self.f.next_room if self.f.next_room and self.f.next_room != self.here else ""
         if target_room and self.maybe(0.8):
-            out.append(self.pick("First I reach {room}, then I scan it for the {c}.",
-                                 "Subgoal: get to {room} and look around there.",
-                                 "Step one is {room}; step two is to search it.").format(
+            out.append(self.pick("First I [reach|get to|make my way to] {room}, then I [scan|search|check] it for "
+                                 "the {c}.", "Subgoal: [get to|reach] {room} and look around there.",
+                                 "Step one is {room}; step two is to [search|check] it.",
+                                 "[My|The] next subgoal is {room}, [to search it|to look for the {c} there]."
+                                 ).format(
                 room=self.room(target_room), c=self.cat))
         return out
 
@@ -280,34 +386,55 @@ class _Writer:
         earlier = [r for r in f.rooms_visited if r != self.here]
         ruled = [r for r in f.rooms_ruled_out if r != self.here] if not f.goal_visible else []
         if ruled:
-            out.append(self.pick("I have already searched {x} and the {c} was not there.",
-                                 "{X}: checked already, no {c}.", "My notes rule out {x}.").format(
-                x=_join([self.room(r) for r in ruled]), X=_join([self.room(r) for r in ruled]).capitalize(),
-                c=self.cat))
+            out.append(self.lead(self.pick(
+                "I have already [searched|checked|been through] {x} and the {c} was not there.",
+                "{X}: checked already, no {c}.", "My [notes|memory] [rule|rules] out {x}.",
+                "[No|There was no] {c} in {x}, which I have already searched.",
+                "{X} {be} ruled out: I [searched|checked] {them} [earlier|before] [without luck|]."
+            ).format(
+                x=_join([self.room(r) for r in ruled]), X=_join([self.room(r) for r in ruled]),
+                be="is" if len(ruled) == 1 else "are", them="it" if len(ruled) == 1 else "them",
+                c=self.cat)))
         if self.here in f.rooms_ruled_out and not f.goal_visible:
             out.append(self.pick("I have searched this room before.", "This room is already ruled out.",
-                                 "I have been through {room} already.").format(room=self.room(self.here)))
+                                 "I have been through {room} already [and found nothing|].").format(
+                room=self.room(self.here)))
         elif earlier and not ruled:
-            out.append(self.pick("So far I have been in {x} besides this room.", "Before this I passed through {x}.",
-                                 "I came here by way of {x}.").format(x=_join([self.room(r) for r in earlier])))
+            out.append(self.lead(self.pick(
+                "So far I have been in {x} besides this room.", "Before this I [passed|went|came] through {x}.",
+                "I came here by way of {x}.", "[Earlier|Before] I was in {x}.").format(
+                x=_join([self.room(r) for r in earlier]))))
         elif not earlier:
-            out.append(self.pick("This is the first room I have been in.", "I have not been anywhere else yet.",
-                                 "Nothing is ruled out yet; this is where I started."))
+            out.append(self.pick("This is the first room I have been in.",
+                                 "I have not been [anywhere else|in any other room|elsewhere] [yet|so far|].",
+                                 "[No other room|Nowhere else] [has been searched|has been visited] [yet|so far].",
+                                 "Nothing is ruled out yet; this is where I started.",
+                                 "[I started here|This is where I started], so no room is ruled out yet."))
         unvisited = list(dict.fromkeys(e.split(">", 1)[1] for e in f.exits_open))
         if unvisited and (not self.tracking or self.maybe(0.3)):
-            out.append(self.pick("Still unexplored: {x}.", "I have not been in {x} yet.",
-                                 "Doorways lead on to {x}, where I have not been.").format(
-                x=_join([self.room(r) for r in unvisited[:3]])))
+            out.append(self.lead(self.pick(
+                "Still unexplored: {x}.", "I have not been in {x} yet.",
+                "[Doorways|Open doors|Exits] lead on to {x}, where I have not been.",
+                "{X} {be} still [unexplored|unvisited|left to see].").format(
+                be="is" if len(unvisited[:3]) == 1 else "are", X=_join(
+                    [self.room(r) for r in unvisited[:3]]),
+                x=_join([self.room(r) for r in unvisited[:3]]))))
         if f.exits_taken and self.maybe(0.4):
             came = f.exits_taken[-1].split(">", 1)[0]
-            out.append(self.pick("I came in from {room}.", "Behind me is {room}, where I came from.").format(
+            out.append(self.pick("I came in from {room}.", "Behind me is {room}, where I came from.",
+                                 "I [entered|got here] from {room}.").format(
                 room=self.room(came)))
         return out
 
     # --- 4. the next action -------------------------------------------------------------------------------------
     def decision(self) -> str:
         m, reason = self.r.manoeuvre, self._reason()
-        return f"Decision: {m}, {reason}." if reason else f"Decision: {m}."
+        landmark = self.others[0] if self.others and m != STOP and self.maybe(0.6) else None
+        if landmark is not None:  # a landmark in view ties the move to this scene
+            reason += self.pick(", [past|going by|keeping clear of|with] the {o} {side}",
+                                "; the {o} [stays|is|remains] {side}").format(
+                o=f"{landmark.color} {self.noun(landmark.category)}".strip(), side=self.side(landmark))
+        return f"Decision: {m}, {reason}."
 
     def _reason(self) -> str:
         m, f = self.r.manoeuvre, self.f
@@ -315,73 +442,99 @@ class _Writer:
             d = self.goal_seen[0].distance if self.goal_seen else f.goal_distance
             what = "the target" if self.tracking else f"the {self.cat}"
             bank = ("since I am {d:.1f} m from {w}, close enough", "because {w} is within reach, {d:.1f} m off",
-                    "as {w} is right here, {d:.1f} m away")
+                    "as {w} is right here, {d:.1f} m away", "[with|having] {w} [only|just] {d:.1f} m [away|off]",
+                    "because [the remaining|the last] {d:.1f} m to {w} is [near enough|close enough]")
             return self.pick(*bank).format(d=d, w=what)
         if self.goal_seen:
             v, what = self.goal_seen[0], ("the target" if self.tracking else f"the {self.cat}")
             return {
-                FORWARD: self.pick("because {w} is ahead, {d:.1f} m away", "to close the {d:.1f} m to {w}"),
-                TURN_LEFT: self.pick("to bring {w} back to the centre of the view", "because {w} drifts to my left"),
-                TURN_RIGHT: self.pick("to bring {w} back to the centre of the view", "because {w} drifts to my right"),
-                WAIT: self.pick("since {w} has paused and I keep my distance", "to let {w} move on first"),
+                FORWARD: self.pick("because {w} is [ahead|in front of me], {d:.1f} m away",
+                                   "to close the {d:.1f} m to {w}", "[heading|going] [straight|right] at {w}",
+                                   "since nothing stands between me and {w}"),
+                TURN_LEFT: self.pick("to bring {w} back to the [centre|middle] of the [view|frame]",
+                                     "because {w} [drifts|sits|is] to my left", "[swinging|turning] toward {w}",
+                                     "to face {w} [squarely|head on|]"),
+                TURN_RIGHT: self.pick("to bring {w} back to the [centre|middle] of the [view|frame]",
+                                      "because {w} [drifts|sits|is] to my right", "[swinging|turning] toward {w}",
+                                      "to face {w} [squarely|head on|]"),
+                WAIT: self.pick("since {w} has [paused|stopped for now] and I keep my distance",
+                                "to let {w} move on first", "[holding|keeping] my place [behind|back from] {w}"),
             }[m].format(w=what, d=v.distance)
         if self.tracking:
             return {
-                FORWARD: "to catch up along the way the target went",
-                TURN_LEFT: "to follow the route the target took to the left",
-                TURN_RIGHT: "to follow the route the target took to the right",
-                WAIT: "and watch for the target to reappear",
+                FORWARD: self.pick("to catch up along the way the target went",
+                                   "[going|pressing] on [where|the way] the target [went|was heading]"),
+                TURN_LEFT: self.pick("to follow the route the target took to the left",
+                                     "since the target [went|turned|headed] left"),
+                TURN_RIGHT: self.pick("to follow the route the target took to the right",
+                                      "since the target [went|turned|headed] right"),
+                WAIT: self.pick("and watch for the target to reappear", "until the target shows up again"),
             }[m]
         target_room = f.next_room if f.next_room and f.next_room != self.here else ""
         if target_room:
             room = self.room(target_room)
             return {
-                FORWARD: self.pick("heading for {r}, which I have not searched", "toward {r}, the next room to check"),
-                TURN_LEFT: self.pick("to line up with the way to {r}", "since the way to {r} bends left"),
-                TURN_RIGHT: self.pick("to line up with the way to {r}", "since the way to {r} bends right"),
-                WAIT: "before I head to {r}",
+                FORWARD: self.pick("heading for {r}, which I have not [searched|checked|seen]",
+                                   "toward {r}, the next room to [check|search]", "[on my way|making my way] to {r}",
+                                   "since {r} [lies|is] [ahead|this way]"),
+                TURN_LEFT: self.pick("to line up with the way to {r}", "since the way to {r} [bends|turns] left",
+                                     "[because|as] {r} is [off|over] to the left"),
+                TURN_RIGHT: self.pick("to line up with the way to {r}", "since the way to {r} [bends|turns] right",
+                                      "[because|as] {r} is [off|over] to the right"),
+                WAIT: self.pick("before I head to {r}", "[then|and then] on to {r}"),
             }[m].format(r=room)
         if f.search_reason == "start" and m in (TURN_LEFT, TURN_RIGHT):
-            return self.pick("to look around {r} before I leave it", "to scan the rest of {r}").format(
+            return self.pick("to look around {r} before I leave it", "to scan the rest of {r}",
+                             "[turning|sweeping] the view across {r}", "so that I see all of {r} [first|]").format(
                 r=self.room(self.here))
         if f.in_doorway:
-            return self.pick("to get through this doorway", "to pass from this doorway into the next room")
+            return self.pick("to get through this [doorway|door|opening]",
+                             "to pass from this [doorway|door] into the next room",
+                             "[since|as] I am [in|at] the [doorway|threshold] of {r}").format(r=self.room(self.here))
         side = {TURN_LEFT: "left", TURN_RIGHT: "right"}.get(m)
         if side and f.room_exits > 1:
-            return self.pick("to take the exit on my {s} out of {r}", "toward the {s} of {r}'s {n} exits").format(
+            return self.pick("to take the exit on my {s} out of {r}", "toward the {s} of {r}'s {n} exits",
+                             "[picking|choosing] the {s} [one|exit] of the {n} [exits|doorways] [here|in {r}]").format(
                 s=side, r=self.room(self.here), n=f.room_exits)
         return {
-            FORWARD: self.pick("crossing {r} toward its way out", "to keep moving through {r}"),
-            TURN_LEFT: self.pick("to follow the way out of {r}", "as the path through {r} bends left"),
-            TURN_RIGHT: self.pick("to follow the way out of {r}", "as the path through {r} bends right"),
-            WAIT: "while I take in {r}",
+            FORWARD: self.pick("crossing {r} toward its way out", "to keep moving through {r}",
+                               "[since|as] the floor of {r} is [clear|open] ahead"),
+            TURN_LEFT: self.pick("to follow the way out of {r}", "as the path through {r} [bends|turns] left"),
+            TURN_RIGHT: self.pick("to follow the way out of {r}", "as the path through {r} [bends|turns] right"),
+            WAIT: self.pick("while I take in {r}", "[looking|pausing] [over|in] {r}"),
         }[m].format(r=self.room(self.here))
 
     def goal_line(self) -> str:
         if self.goal_seen:
-            return self.pick("Goal: visible.", "Goal: visible, so the search part is done." if not self.tracking
-                             else "Goal: visible, the target is in sight.")
-        return self.pick("Goal: not visible.", "Goal: not visible from here.", "Goal: not visible in this frame.")
+            return self.pick("Goal: visible.", "Goal: visible, [so the search part is done|and I know where it is]."
+                             if not self.tracking else "Goal: visible, the target is [in sight|in view].")
+        return self.pick("Goal: not visible.", "Goal: not visible.", "Goal: not visible [from here|yet|so far].",
+                         "Goal: not visible, [none of what I see is|I have not found] the {c} [yet|].").format(
+            c=self.cat)
 
     # --- the summary, which becomes memory ----------------------------------------------------------------------
     def summary(self) -> str:
-        f, room = self.f, self.room(self.here)
+        f, room = self.f, room_label(self.here) if self.here else "this passage"  # memory keeps the identity
         seen = _join([self.thing(v) for v in (self.goal_seen[:1] + self.others)]) if f.visible else ""
-        bank = ("{R}: {x}", "In {r} I saw {x}", "{R} holds {x}") if seen else (
-            "{R}: nothing notable in view", "In {r} I saw no furniture")
-        parts = [self.pick(*bank).format(R=room.capitalize(), r=room, x=seen)]
+        bank = ("{R}: {x}", "In {r} I saw {x}", "{R} [holds|has] {x}", "[Saw|Spotted] {x} in {r}") if seen else (
+            "{R}: nothing notable in view", "In {r} I saw no furniture", "{R}: [bare|empty] [walls|view]")
+        parts = [self.pick(*bank).format(R=room, r=room, x=seen)]
         if self.tracking:
             parts.append("the target in sight" if self.goal_seen else "the target out of sight")
         elif self.goal_seen:
-            parts.append(self.pick("the {c} is here, {d:.1f} m away", "found the {c} here").format(
+            parts.append(self.pick("the {c} is here, {d:.1f} m away", "found the {c} [here|in it]",
+                                   "[goal|the {c}] [found|located], {d:.1f} m off").format(
                 c=self.cat, d=self.goal_seen[0].distance))
         elif self.here in f.rooms_ruled_out:
-            parts.append(self.pick("searched, no {c}", "ruled out, the {c} is not here").format(c=self.cat))
+            parts.append(self.pick("searched, no {c}", "ruled out, the {c} is not here",
+                                   "[checked|searched] [it|]: no {c}").format(c=self.cat))
         else:
-            parts.append(self.pick("no {c} seen yet", "the {c} not found so far").format(c=self.cat))
+            parts.append(self.pick("no {c} seen yet", "the {c} not found so far", "[still|] no sign of the {c}"
+                                   ).format(c=self.cat))
         unvisited = list(dict.fromkeys(e.split(">", 1)[1] for e in f.exits_open))
         if unvisited and not self.tracking:
-            parts.append(self.pick("exits left to {x}", "still to visit: {x}").format(
+            parts.append(self.pick("exits left to {x}", "still to visit: {x}", "[unexplored|unvisited]: {x}",
+                                   "[doors|exits] [on|lead] to {x}").format(
                 x=_join([self.room(r) for r in unvisited[:3]])))
         return "; ".join(parts) + "."
 
@@ -421,5 +574,11 @@ def write(request: AnnotationRequest, max_objects: int = 3) -> str:
     perception.insert(w.rng.randint(1, len(perception)), goal)
     middle = [w.decomposition(), w.visited()]
     w.rng.shuffle(middle)
-    thoughts = perception + middle[0] + middle[1] + [w.decision()]
-    return f"<think>{' '.join(thoughts)}</think><summary>{w.summary()}</summary>"
+    thoughts = [w.vary(t) for t in perception + middle[0] + middle[1] + [w.decision()]]
+    return f"<think>{_tidy(' '.join(thoughts))}</think><summary>{_tidy(w.summary())}</summary>"
+
+
+def _tidy(text: str) -> str:
+    """Spaces left by empty alternatives ("in view ." -> "in view."), and every sentence starts with a capital."""
+    text = re.sub(r" +([.,;:])", r"\1", re.sub(r" {2,}", " ", text)).strip()
+    return re.sub(r"(^|[.!?] )([a-z])", lambda m: m.group(1) + m.group(2).upper(), text)
