@@ -190,7 +190,7 @@ def test_a_mix_with_video_qa_rows_trains(built: Path, tmp_path: Path) -> None:
     model = build_model(cfg, tokenizer)
     batch = collate(qa)
     terms = loss_terms(model(batch), batch, cfg)
-    assert float(terms["mse"]) == 0.0 and float(terms["ce_qa"]) > 0 and "ce_nav" not in terms
+    assert float(terms["mse"].detach()) == 0.0 and float(terms["ce_qa"]) > 0 and "ce_nav" not in terms
     assert torch.isclose(terms["loss"], (1 - cfg.alpha) * terms["ce"])
     figures = train(tiny(max_steps=3, batch_size=4), [tmp_path / "mix"], tmp_path / "run", progress=False)
     assert figures["step"] == 3 and np.isfinite(figures["loss"])
