@@ -354,14 +354,17 @@ class _Writer:
                               "There is no telling which room holds a {c}, so I go through them [in turn|one by one]."
                               ).format(
                 c=self.cat)]
+        named = rooms[: self.rng.randint(1, 2)]
+        if here_type in rooms and here_type not in named:
+            named.append(here_type)
         prior = self.pick("A {c} is [usually|typically|most often] found in {a}.", "{C} tends to be in {a}.",
                           "Most homes [keep|have|put] a {c} in {a}.", "[In most homes|Usually], the {c} is in {a}.",
                           "The likeliest place for a {c} is {a}.").format(
-            c=self.cat, C=_article(self.cat), a=" or ".join(_article(t) for t in rooms[: self.rng.randint(1, 2)]))
+            c=self.cat, C=_article(self.cat), a=" or ".join(_article(t) for t in named))
         if here_type in rooms:
             follow = self.pick(" This is {a}, so it is worth [looking|searching] around here first.",
                                " I am in {a}, so this room is a [good|sensible|promising] place to [search|look].",
-                               " [And|] {A} is [exactly|just] where I am.").format(
+                               " {A} is [one of those|among them], and that is where I am.").format(
                 a=_article(here_type), A=_article(here_type))
         else:
             follow = self.pick(" This is {a}, so I should [move on|leave|look elsewhere].",
@@ -535,7 +538,7 @@ class _Writer:
         if unvisited and not self.tracking:
             parts.append(self.pick("exits left to {x}", "still to visit: {x}", "[unexplored|unvisited]: {x}",
                                    "[doors|exits] [on|lead] to {x}").format(
-                x=_join([self.room(r) for r in unvisited[:3]])))
+                x=_join([room_label(r) for r in unvisited[:3]])))
         return "; ".join(parts) + "."
 
 

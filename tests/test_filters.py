@@ -208,3 +208,37 @@ def test_privileged_reasoning_says_what_the_search_ruled_out_and_where_it_goes(c
                                                                       search_reason=""))
     (plain,) = build_annotator("privileged", PrivilegedOptions()).annotate([shortest])
     assert "searched" not in plain.text and "head for" not in plain.text
+
+
+@pytest.mark.parametrize(
+    ("text", "stop", "visible", "reason"),
+    [
+        (GOOD.replace("The way ahead is open.", "I have arrived, so I stop."), False, None, "stop_wording_on_non_stop"),
+        (GOOD.replace("Goal: visible.", "Goal: not visible.").replace("Decision: forward.", "Decision: stop."),
+         True, (), "stop_goal_not_visible"),
+        (GOOD.replace("I can see a red chair ahead.", "Judging by the furniture, this is the bedroom. I see only walls "
+                      "and floor."), False, None, "room_claim_empty_view"),
+        (GOOD.replace("I can see a red chair ahead.", "Judging by the furniture, this is the bedroom."), False,
+         "other_room", "room_claim_unsupported"),
+        (GOOD.replace("I can see a red chair ahead.", "Nothing notable is here."), False, None,
+         "empty_view_contradicted"),
+    ],
+)
+def test_consistency_drops_contradictions_with_the_right_reason(chair_in_view: Annotation, text: str, stop: bool,
+                                                                 visible: object, reason: str) -> None:
+    request = chair_in_view.request
+    facts = request.facts
+    if visible == ():
+        facts = dataclasses.replace(facts, visible=(), goal_visible=False)
+    elif visible == "other_room":  # the only thing in view stands in another room than the robot
+        facts = dataclasses.replace(facts, visible=tuple(dataclasses.replace(v, room_id="elsewhere")
+                                                         for v in facts.visible))
+    crafted = dataclasses.replace(request, facts=facts, stop=stop)
+    verdict = build_filter("consistency", filter_class("consistency").Options()).judge(
+        Annotation(crafted, AnnotationResponse(crafted.request_id, text), parse_response(text)))
+    assert not verdict.keep and verdict.reason == reason
+    assert reason in filter_class("consistency").reasons
+
+
+def test_consistency_keeps_a_consistent_text(chair_in_view: Annotation) -> None:
+    assert build_filter("consistency", filter_class("consistency").Options()).judge(chair_in_view).keep

@@ -85,13 +85,16 @@ def reference_distinct(n_words: int = SIZE_MATCHED_WORDS) -> dict[str, Any]:
 # --- the paper's four parts ------------------------------------------------------------------------------------
 _PERCEPTION = re.compile(r"\b(see|seen|view|frame|sight|visible|notice|spot|in front of me|ahead of me|"
                          r"on my (left|right)|shows?)\b")
-_DECOMPOSITION = re.compile(r"\b(usually|often|typically|tends? to|likely|most homes|first\b.*\bthen|subgoal|"
+_DECOMPOSITION = re.compile(r"\b(usually|often|typically|tends? to|likely|likeliest|most homes|first\b.*\bthen|"
+                            r"subgoal|"
                             r"plan|step one|two (parts|things)|all that is left|search is over|once i|any room|"
                             r"no telling)\b")
-_VISITED = re.compile(r"\b(already|searched|checked|ruled out|visited|been (in|through)|not (yet )?(searched|"
-                      r"checked|visited|been)|unexplored|haven't|have not (looked|searched|been|checked)|"
-                      r"still open|came (in|through|here)|passed through|been in|been anywhere|where i started|"
-                      r"left behind)\b")
+_VISITED = re.compile(
+    r"\b(already|searched|checked|ruled out|rules? out|visited|unvisited|unexplored|been (in|through|anywhere)|"
+    r"been (searched|visited)|not (yet )?(searched|checked|visited|been)|haven't|"
+    r"have not (looked|searched|been|checked)|"
+    r"still open|left to see|came (in|through|here|from)|(passed|went) through|where i started|i was in|entered|"
+    r"got here from|left behind)\b")
 _ACTION_GROUND = re.compile(r"\b(door(way)?s?|exit|goal|target|person|photo|" + "|".join(_ROOMS) + "|"
                             + "|".join(sorted(map(re.escape, OBJECT_VOCABULARY), key=len, reverse=True))
                             + r")\b")
