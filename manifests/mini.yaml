@@ -22,7 +22,7 @@ think:
   fill_to_target: true
   triggers: [episode_start, stop, goal_first_visible, search_choice, branch, new_room, revisit, doorway,
              target_occluded, distractor_close]
-annotator: {name: privileged}
+annotator: {name: privileged_v2}
 filters:
   - format
   - {name: think_length, options: {min_chars: 60, max_chars: 1500}}
@@ -30,6 +30,7 @@ filters:
   - grounding
   - goal_consistency
   - expert_agreement
+  - consistency
 memory: {max_entries: 6}
 splits: {train: 0.8, val: 0.1, test: 0.1}
 shards: {max_rows: 1000, row_group_rows: 128, jpeg_quality: 90}
