@@ -22,6 +22,7 @@ import pyarrow.parquet as pq
 
 from annotators.parse import parse_response
 from annotators.records import named_categories
+from navdata.audit.text import teaching_figures
 from navdata.manifest import LEDGER, MANIFEST
 from navdata.recipe import ScenesSpec
 from navdata.shards import DATA_DIR, EPISODES_DIR, SPLITS
@@ -407,6 +408,7 @@ def audit(ds: Dataset) -> Audit:
     }
     figures["repetition"] = {"cot": repetition([a.think for a in kept]),
                              "summary": repetition([a.summary for a in kept])}
+    figures["teaching"] = teaching_figures([(a.think, rows[a.index]) for a in kept], rows, ds.annotator)
     if ds.has_visible:
         named = ungrounded_objects(ds, views)
         figures["grounding"] = {"kept": _grounding(named[a.index] for a in kept),

@@ -233,6 +233,42 @@ def _text_section(audits: Sequence[Audit]) -> str:
             + _section("grounding", "Objects named that were not visible or remembered", _columns(audits, grounding)))
 
 
+def _teaching_section(audits: Sequence[Audit]) -> str:
+    """Whether the reasoning teaches: skeletons, size-matched distinct-n beside a reference, the four parts,
+    contradictions, label checks and memory."""
+
+    def cell(_: int, a: Audit) -> str:
+        t = a.figures["teaching"]
+        sk, sm, ref = t["skeletons"], t["size_matched"], t["reference"]
+        top = "".join(f'<li><span class="count">&times;{n}</span> {e(s)}</li>' for s, n in sk["top"])
+        cov = [[p, c["applies"], c["present"], pct(c["rate"])] for p, c in t["coverage"].items()]
+        con = t["contradictions"]
+        tr, mem = t["trajectory"], t["memory"]
+        return (
+            _table(["sentences", "skeletons", "top-20 share"], [[f"{sk['sentences']:,}", f"{sk['skeletons']:,}",
+                                                                  pct(sk["top_share"])]])
+            + f"<h4>Most common skeletons</h4><ol class=reused>{top}</ol>"
+            + _table(["size-matched", "words", "distinct-1", "distinct-2", "distinct-3"], [
+                ["reasoning", f"{sm['words']:,}", num(sm["distinct_1"], 3), num(sm["distinct_2"], 3),
+                 num(sm["distinct_3"], 3)],
+                [f"reference ({e(ref['source'])})", f"{ref['words']:,}", num(ref["distinct_1"], 3),
+                 num(ref["distinct_2"], 3), num(ref["distinct_3"], 3)]])
+            + _table(["part", "applies", "present", "coverage"], cov)
+            + _table(["contradiction", "texts"], [[k, v] for k, v in con.items()])
+            + _table(["label check", "value"], [[k, v if not isinstance(v, float) else num(v, 3)]
+                                                for k, v in tr.items()])
+            + _table(["memory (last step of each episode)", "value"],
+                     [[k, v if not isinstance(v, float) else num(v, 2)] for k, v in mem.items()])
+            + (f'<p class="warn">By construction: {e(t["by_construction"])}</p>' if t["by_construction"] else "")
+            + '<p class="muted">Skeleton: a sentence with numbers, objects, rooms, colours, sides and lists of '
+              "described things replaced by placeholders. Distinct-n over the first words of the reasoning only "
+              "(it falls with corpus size; the reference is plain prose cut to at most the same count). A part "
+              "applies to every think step, except visited rooms: goal tasks with a non-empty memory. The action "
+              "counts when its reason names a room, object, doorway, goal or target.</p>")
+
+    return _section("teaching", "Reasoning that teaches", _columns(audits, cell))
+
+
 def _ratings_section(ratings: dict[str, Any] | None) -> str:
     if ratings is None:
         return ""
@@ -357,7 +393,7 @@ def render(audits: Sequence[Audit], samples: Sequence[Sequence[AnnotationView]],
     payload = payload.replace("&", "\\u0026").replace("<", "\\u003c").replace(">", "\\u003e")
     links = " ".join(f'<a href="#{k}">{e(t)}</a>' for k, t in (
         ("counts", "counts"), ("think", "goals & think ratio"), ("drops", "drops"), ("agreement", "agreement"),
-        ("lengths", "lengths"), ("diversity", "diversity"), ("grounding", "grounding"),
+        ("lengths", "lengths"), ("diversity", "diversity"), ("grounding", "grounding"), ("teaching", "teaching"),
         *((("ratings", "ratings"),) if ratings else ()), ("samples", "samples")))
     return f"""<!doctype html>
 <html lang="en"><head><meta charset="utf-8">
@@ -371,6 +407,7 @@ def render(audits: Sequence[Audit], samples: Sequence[Sequence[AnnotationView]],
 {_counts_section(audits)}
 {_drops_section(audits)}
 {_text_section(audits)}
+{_teaching_section(audits)}
 {_samples_section(audits, samples, frames)}
 <script type="application/json" id="{FIGURES_ID}">{payload}</script>
 </main></body></html>

@@ -5,6 +5,7 @@ they judge any annotator alike.
 
 from __future__ import annotations
 
+import math
 import re
 from collections import Counter
 from collections.abc import Iterable, Sequence
@@ -149,3 +150,78 @@ def contradiction_figures(items: Sequence[tuple[str, dict[str, Any]]]) -> dict[s
     """Counts of the `consistency` filter's text rules over (think text, row) pairs (rows give stop and task)."""
     found = [contradictions(text, row["stop"], row["task"]) for text, row in items]
     return {"texts": len(items), "with_any": sum(bool(f) for f in found), **Counter(c for f in found for c in f)}
+
+
+# --- trajectories and memory ---------------------------------------------------------------------------------
+SLIP_DEG = 30.0  # a segment "slips" when the heading and the direction of travel differ by more than this
+_MEMORY_ROOM = re.compile(r"\b(living room|kitchen|bedroom|bathroom|office|corridor|room) (\d+)\b", re.IGNORECASE)
+_MEMORY_ENTRY = re.compile(r"\[step \d+\] ")
+_SEARCHED_NOTE = re.compile(r"\b(searched|ruled out|checked)\b", re.IGNORECASE)
+
+
+def trajectory_figures(rows: Iterable[dict[str, Any]]) -> dict[str, Any]:
+    """Label checks from the rows alone: heading slip along each label, turn labels against where the label goes,
+    stand-still stops (a stop that does not end the episode) and waits that move."""
+    slips: list[float] = []
+    turns = contradicted = mid_stops = moving_waits = labels = 0
+    for row in rows:
+        points = [(0.0, 0.0, 0.0), *[tuple(p) for p in row["trajectory"]]]
+        labels += 1
+        for (x0, y0, t0), (x1, y1, _t1) in zip(points, points[1:], strict=False):
+            if math.hypot(x1 - x0, y1 - y0) > 0.05:
+                travel = math.atan2(y1 - y0, x1 - x0)
+                slips.append(abs(math.degrees(math.atan2(math.sin(travel - t0), math.cos(travel - t0)))))
+        manoeuvre, second = row["expert_manoeuvre"], points[min(2, len(points) - 1)]
+        if manoeuvre in ("turn left", "turn right"):
+            turns += 1
+            contradicted += (manoeuvre == "turn left" and second[1] < -0.1) or (
+                manoeuvre == "turn right" and second[1] > 0.1)
+        mid_stops += manoeuvre == "stop" and not row["stop"]
+        moving_waits += manoeuvre == "wait" and any(math.hypot(p[0], p[1]) > 0.05 for p in points)
+    slips.sort()
+    return {"labels": labels, "segments": len(slips),
+            "median_slip_deg": slips[len(slips) // 2] if slips else None,
+            "slip_over_30": sum(s > SLIP_DEG for s in slips) / len(slips) if slips else None,
+            "turn_labels": turns, "turn_against_motion": contradicted, "stop_without_end": mid_stops,
+            "wait_that_moves": moving_waits}
+
+
+def memory_figures(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
+    """What memory holds at the last step of each episode: entries, rooms named by identity, rooms noted as
+    searched; and how often a room's entry repeats within one memory (one entry per room means none)."""
+    last: dict[str, str] = {}
+    for row in rows:
+        last[row["episode_id"]] = row["memory"] or ""
+    entries, rooms, searched, duplicated = [], [], 0, 0
+    for memory in last.values():
+        parts = [p for p in _MEMORY_ENTRY.split(memory) if p]
+        entries.append(len(parts))
+        named = [tuple(m.lower() for m in _MEMORY_ROOM.search(p).groups()) for p in parts if _MEMORY_ROOM.search(p)]
+        rooms.append(len(set(named)))
+        duplicated += len(named) - len(set(named))
+        searched += sum(bool(_SEARCHED_NOTE.search(p)) for p in parts)
+    n = len(last)
+    return {"episodes": n, "entries_mean": sum(entries) / n if n else None,
+            "entries_max": max(entries, default=0), "rooms_named_mean": sum(rooms) / n if n else None,
+            "entries_naming_a_room": sum(rooms), "searched_notes": searched,
+            "same_room_twice": duplicated}
+
+
+BY_CONSTRUCTION = {
+    "privileged": "expert agreement, grounding and goal status are true by construction: the annotator writes its "
+                  "decision from the expert's manoeuvre, names only instances in the facts and states the facts' "
+                  "goal status; the filters on them cannot drop anything. The four-part coverage and the "
+                  "contradiction counts of this annotator follow from its clause banks, so they check the code, not "
+                  "a model.",
+}
+
+
+def teaching_figures(items: Sequence[tuple[str, dict[str, Any]]], rows: Sequence[dict[str, Any]],
+                     annotator: str) -> dict[str, Any]:
+    """Every figure of the section "reasoning that teaches", for kept (think text, row) pairs."""
+    texts = [t for t, _ in items]
+    note = next((v for k, v in BY_CONSTRUCTION.items() if annotator.startswith(k)), "")
+    return {"skeletons": skeleton_figures(texts), "size_matched": size_matched_distinct(texts),
+            "reference": reference_distinct(),
+            "coverage": coverage(items), "contradictions": contradiction_figures(items),
+            "trajectory": trajectory_figures(rows), "memory": memory_figures(rows), "by_construction": note}
