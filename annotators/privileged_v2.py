@@ -241,8 +241,11 @@ class _Writer:
                              "searching] for.", "{X}, {d} and {side}, is the goal.",
                              "[Finally|At last|Good], {x} {side}, {d}.")
         x = self.thing(v)
+        where = "" if v.room_id in ("", self.here) else self.pick(
+            " It is in {r}, [through|past] the [doorway|door].", " It stands in {r}, not in [this room|my room]."
+        ).format(r=self.room(v.room_id))
         return line.format(x=x, X=x[0].upper() + x[1:], side=self.side(v), d=self.dist(v.distance),
-                           a=_article(self.cat))
+                           a=_article(self.cat)) + where
 
     def _relation(self) -> str:
         """Where two visible things stand relative to each other."""
@@ -517,12 +520,23 @@ class _Writer:
 
     # --- the summary, which becomes memory ----------------------------------------------------------------------
     def summary(self) -> str:
+        """One room's note for memory: its identity, what is in it (and what was seen through its doorways), the
+        goal found or ruled out there, and the exits left."""
         f, room = self.f, room_label(self.here) if self.here else "this passage"  # memory keeps the identity
-        seen = _join([self.thing(v) for v in (self.goal_seen[:1] + self.others)]) if f.visible else ""
-        bank = ("{R}: {x}", "In {r} I saw {x}", "{R} [holds|has] {x}", "[Saw|Spotted] {x} in {r}") if seen else (
-            "{R}: nothing notable in view", "In {r} I saw no furniture", "{R}: [bare|empty] [walls|view]")
-        parts = [self.pick(*bank).format(R=room, r=room, x=seen)]
-        if self.tracking:
+        shown = self.goal_seen[:1] + self.others
+        here = [self.thing(v) for v in shown if v.room_id == self.here]
+        inside = _join(here) if here else ""
+        bank = ("{R}: {x}", "In {r} I saw {x}", "{R} [holds|has] {x}", "[Saw|Spotted] {x} in {r}") if inside else (
+            "{R}: nothing notable in it", "In {r} I saw no furniture", "{R}: [bare|empty] [walls|view]")
+        parts = [self.pick(*bank).format(R=room, r=room, x=inside)]
+        for other in dict.fromkeys(v.room_id for v in shown if v.room_id and v.room_id != self.here):
+            parts.append(self.pick("through the [door|doorway] {x} in {r}", "{x} [seen|visible] in {r}").format(
+                x=_join([self.thing(v) for v in shown if v.room_id == other]), r=room_label(other)))
+        if self.goal_seen and not self.tracking and self.goal_seen[0].room_id not in ("", self.here):
+            parts.append(self.pick("the {c} is in {g}, {d:.1f} m away", "[goal|the {c}] [found|located] in {g}"
+                                   ).format(c=self.cat, g=room_label(self.goal_seen[0].room_id),
+                                            d=self.goal_seen[0].distance))
+        elif self.tracking:
             parts.append("the target in sight" if self.goal_seen else "the target out of sight")
         elif self.goal_seen:
             parts.append(self.pick("the {c} is here, {d:.1f} m away", "found the {c} [here|in it]",

@@ -4,6 +4,7 @@ every filter, rooms by identity in memory (one entry per room, replaced on revis
 from __future__ import annotations
 
 import dataclasses
+import re
 
 from synthetic_episodes import CHAIR, SOFA, make_episode
 
@@ -126,3 +127,15 @@ def test_memory_block_layouts() -> None:
         assert "by must be one of" in str(error)
     else:
         raise AssertionError("an unknown layout must be refused")
+
+
+def test_the_room_seen_through_a_doorway_is_not_the_room_stood_in() -> None:
+    request = _requests()[12]
+    facts = dataclasses.replace(request.facts, room_id="room_0", room_type="living_room", visible=(SOFA, LAMP),
+                                goal_visible=False)
+    for seed in range(10):
+        text = write(dataclasses.replace(request, facts=facts, seed=seed))
+        summary = parse_response(text).summary.lower()
+        assert summary.startswith(("room 0", "in room 0", "saw", "spotted")) and "lamp" in summary
+        assert re.search(r"lamp[^;]* room 1\b", summary), summary  # the lamp is noted with its own room
+        assert "room 1" in parse_response(text).think.lower()
