@@ -190,7 +190,7 @@ class _Writer:
             listing = _join([f"{self.thing(v)} {self.side(v)}" + (f", {self.dist(v.distance)}," if self.maybe(0.4)
                                                                     else "") for v in inside]).rstrip(",")
             out.append(self.lead(self.pick(
-                "Around me I [can see|see|notice] {x}.", "The [view|frame|picture] [here|now|] shows {x}.",
+                "[Around|Near|About] me I [can see|see|notice] {x}.", "The [view|frame|picture] [here|now|] shows {x}.",
                 "In this room I [notice|spot|make out|pick out] {x}.", "I [spot|see|notice|can make out] {x}.",
                 "Visible [in the frame|from here|right now]: {x}.", "There is {x} [in view|in sight|here].",
                 "My [camera|view] [picks up|takes in|shows] {x}.").format(x=listing)))
@@ -360,20 +360,29 @@ class _Writer:
         named = rooms[: self.rng.randint(1, 2)]
         if here_type in rooms and here_type not in named:
             named.append(here_type)
-        prior = self.pick("A {c} is [usually|typically|most often] found in {a}.", "{C} tends to be in {a}.",
-                          "Most homes [keep|have|put] a {c} in {a}.", "[In most homes|Usually], the {c} is in {a}.",
-                          "The likeliest place for a {c} is {a}.").format(
+        prior = self.pick("A {c} is [usually|typically|most often|normally] [found|kept|placed] in {a}.",
+                          "{C} [tends|is likely] to be in {a}.", "Most [homes|flats|apartments] [keep|have|put] a {c} "
+                          "in {a}.", "[In most homes|Usually|Typically|More often than not], the {c} is in {a}.",
+                          "The [likeliest|most likely|best] place [for|to find] a {c} is {a}.",
+                          "[Experience|Common sense|The usual layout] says a {c} [belongs|goes|lives] in {a}.",
+                          "[I would|I'd] [expect|bet on|look for] a {c} in {a}.").format(
             c=self.cat, C=_article(self.cat), a=" or ".join(_article(t) for t in named))
         if here_type in rooms:
-            follow = self.pick(" This is {a}, so it is worth [looking|searching] around here first.",
+            follow = self.pick(" This is {a}, so it is worth [looking|searching|checking] [around|] here first.",
                                " I am in {a}, so this room is a [good|sensible|promising] place to [search|look].",
-                               " {A} is [one of those|among them], and that is where I am.").format(
+                               " {A} is [one of those|among them], and that is where I am.",
+                               " [Luckily|Conveniently|As it happens], I am [in|standing in] {a} [now|already|].",
+                               " [So|Then] [this room|the room around me] deserves a [close|careful|proper] look."
+                               ).format(
                 a=_article(here_type), A=_article(here_type))
         else:
             follow = self.pick(" This is {a}, so I should [move on|leave|look elsewhere].",
                                " {A} is an unlikely place for it, so I [plan|mean|intend] to leave.",
-                               " [Here|This room] is {a}, [not a good bet|a poor bet|unlikely], so I [move|go] on."
-                               ).format(
+                               " [Here|This room] is {a}, [not a good bet|a poor bet|unlikely], so I [move|go] on.",
+                               " [Being|Standing] in {a}, I [gain|win] little by [staying|lingering] [here|].",
+                               " {A} [rarely|seldom] [has|holds] one, so [this room|it] is not [worth|where I spend] "
+                               "[my time|much time|long].", " [That rules out|This makes a poor bet of] {a} like this "
+                               "one.").format(
                 a=_article(here_type), A=_article(here_type))
         out = [prior + follow]
         target_room = self.f.next_room if self.f.next_room and self.f.next_room != self.here else ""
@@ -420,7 +429,7 @@ class _Writer:
         if unvisited and (not self.tracking or self.maybe(0.3)):
             out.append(self.lead(self.pick(
                 "Still unexplored: {x}.", "I have not been in {x} yet.",
-                "[Doorways|Open doors|Exits] lead on to {x}, where I have not been.",
+                "[Doorways|Open doors|Exits|Openings] [lead|go] [on|through] to {x}, where I have not [been|looked].",
                 "{X} {be} still [unexplored|unvisited|left to see].").format(
                 be="is" if len(unvisited[:3]) == 1 else "are", X=_join(
                     [self.room(r) for r in unvisited[:3]]),
@@ -437,8 +446,10 @@ class _Writer:
         m, reason = self.r.manoeuvre, self._reason()
         landmark = self.others[0] if self.others and m != STOP and self.maybe(0.6) else None
         if landmark is not None:  # a landmark in view ties the move to this scene
-            reason += self.pick(", [past|going by|keeping clear of|with] the {o} {side}",
-                                "; the {o} [stays|is|remains] {side}").format(
+            reason += self.pick(", [past|going by|keeping clear of|with|steering around|leaving] the {o} {side}",
+                                "; the {o} [stays|is|remains|sits] {side}",
+                                " ([the|that|with the] {o} [is|sits|stands] {side})",
+                                ", [using|with|taking] the {o} {side} as a [landmark|reference|marker]").format(
                 o=f"{landmark.color} {self.noun(landmark.category)}".strip(), side=self.side(landmark))
         return f"Decision: {m}, {reason}."
 
