@@ -49,7 +49,7 @@ _LEADS = ("Right now", "At the moment", "From where I am", "In this frame", "As 
           "This time")
 # phrase-level variants applied across a text, each occurrence drawn on its own: contractions and synonyms
 _VARIANTS = (
-    (re.compile(r"\bI am\b"), ("I am", "I'm")),
+    (re.compile(r"\bI am(?= [a-z])"), ("I am", "I'm")),
     (re.compile(r"\bI have (?=(been|not|already|searched|checked|lost|found|seen|passed)\b)"), ("I have ", "I've ")),
     (re.compile(r"\bhave not\b"), ("have not", "haven't")),
     (re.compile(r"\bis not\b"), ("is not", "isn't")),

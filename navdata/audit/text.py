@@ -86,8 +86,11 @@ def reference_distinct(n_words: int = SIZE_MATCHED_WORDS) -> dict[str, Any]:
 # --- the paper's four parts ------------------------------------------------------------------------------------
 _PERCEPTION = re.compile(r"\b(see|seen|view|frame|sight|visible|notice|spot|in front of me|ahead of me|"
                          r"on my (left|right)|shows?)\b")
-_DECOMPOSITION = re.compile(r"\b(usually|often|typically|tends? to|likely|likeliest|most homes|first\b.*\bthen|"
-                            r"subgoal|"
+_DECOMPOSITION = re.compile(r"\b(usually|often|typically|tends? to|likely|likeliest|most (homes|flats|apartments)|"
+                            r"normally|more often than not|i'?d look for|i would look for|best place|experience says|"
+                            r"(goes|lives) in|first\b.*\bthen|"
+                            r"subgoal|usual layout|common sense|expect|bet on|belongs|rarely|seldom|deserves|"
+                            r"gain little|win little|poor bet|"
                             r"plan|step one|two (parts|things)|all that is left|search is over|once i|any room|"
                             r"no telling)\b")
 _VISITED = re.compile(
