@@ -368,3 +368,30 @@ def test_shards_without_the_visible_column_still_audit(built: tuple[Path, Path],
     out = tmp_path / "old.html"
     assert main(["audit", str(old), "--out", str(out), "--sample", "0"]) == 0
     assert "rebuild to audit grounding" in out.read_text()
+
+
+def test_teaching_figures_match_values_recomputed_from_the_shards(built: tuple[Path, Path]) -> None:
+    from navdata.audit.text import skeleton
+
+    a, _ = built
+    texts = [r["cot"] for f in sorted((a / "data").glob("*.parquet"))
+             for r in pq.read_table(f, columns=["think", "cot"]).to_pylist() if r["think"]]
+    figures = audit(read_build(a)).figures["teaching"]
+    sentences = [s for t in texts for s in re.split(r"(?<=[.!?])\s+", t.strip()) if s]
+    counts = Counter(skeleton(s) for s in sentences)
+    assert figures["skeletons"]["sentences"] == len(sentences)
+    assert figures["skeletons"]["skeletons"] == len(counts)
+    top = sum(n for _, n in counts.most_common(20))
+    assert figures["skeletons"]["top_share"] == pytest.approx(top / len(sentences))
+    budget, grams = 8710, {1: [], 2: [], 3: []}
+    for text in texts:
+        tokens = re.findall(r"[a-z0-9]+(?:'[a-z]+)?", text.lower())[:budget]
+        budget -= len(tokens)
+        for n in grams:
+            grams[n] += [tuple(tokens[i : i + n]) for i in range(len(tokens) - n + 1)]
+        if budget == 0:
+            break
+    assert figures["size_matched"]["words"] == 8710 - budget
+    for n, found in grams.items():
+        assert figures["size_matched"][f"distinct_{n}"] == pytest.approx(len(set(found)) / len(found))
+    assert figures["reference"]["words"] > 0 and figures["by_construction"]  # privileged: the note is there
