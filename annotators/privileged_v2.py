@@ -197,23 +197,24 @@ class _Writer:
             here_type = self.f.room_type.replace("_", " ")
             fits = [v for v in inside if here_type in likely_rooms(v.category)]
             if fits and self.maybe(0.6):
-                out.append(self.pick("The {o} [fits|suits|goes with] a {t}.",
-                                     "A {o} is what a {t} [usually|typically|often] has.",
-                                     "That {o} [matches|agrees with|is consistent with] the room being a {t}.",
-                                     "[Seeing|With] the {o}, a {t} makes sense.").format(
-                    o=self.noun(fits[0].category), t=here_type))
+                out.append(self.pick("The {o} [fits|suits|goes with] {t}.",
+                                     "A {o} is what {t} [usually|typically|often] has.",
+                                     "That {o} [matches|agrees with|is consistent with] the room being {t}.",
+                                     "[Seeing|With] the {o}, {t} makes sense.").format(
+                    o=self.noun(fits[0].category), t=_article(here_type)))
         if beyond:
             rooms = dict.fromkeys(v.room_id for v in beyond)
             for room_id in rooms:
-                things = _join([self.thing(v) for v in beyond if v.room_id == room_id])
+                listed = [self.thing(v) for v in beyond if v.room_id == room_id]
+                things = _join(listed)
                 out.append(self.pick("Through the [doorway|door|opening] I can see into {room}: {x}.",
                                      "Beyond this room, in {room}, there is {x}.",
-                                     "Past the [door|doorway|opening], {x} [stands|sits] in {room}, not in [the room "
+                                     "Past the [door|doorway|opening], {x} {be} in {room}, not in [the room "
                                      "I am in|my room|this room].",
                                      "Further off, in {room}, I [make out|can see|notice] {x}.",
-                                     "{X} [is|stands] [over|off] in {room}, [seen|visible] through the [door|doorway]."
-                                     ).format(X=things[0].upper() + things[1:],
-                    room=self.room(room_id), x=things))
+                                     "{X} {be} [over|off] in {room}, [seen|visible] through the [door|doorway]."
+                                     ).format(X=things[0].upper() + things[1:], be="is" if len(listed) == 1 else "are",
+                                              room=self.room(room_id), x=things))
         relation = self._relation()
         if relation:
             out.append(relation)
@@ -332,13 +333,19 @@ class _Writer:
     # --- 2. task decomposition ----------------------------------------------------------------------------------
     def decomposition(self) -> list[str]:
         if self.tracking:
-            line = self.pick("[My job|The task|What I must do] [has|comes in] two parts: [keep|hold] the target in "
-                             "[view|sight] and [stay|remain|keep] about two metres [behind|back].",
-                             "The plan is [simple|clear]: keep the target in [view|sight], follow [its|their] route, "
-                             "and wait when [it waits|they wait|they pause].",
-                             "Following means two things [here|]: keep the target in view and never [crowd|"
-                             "bump into] them.", "[My plan|The plan] is to [hang back|stay] [about|some] two metres "
-                             "behind and keep the target [centred|in view].")
+            # two subgoals, each from its own bank, in either order
+            see = self.pick("keep the target in [view|sight|frame]", "[never|not] lose sight of [them|the target]",
+                            "keep [them|the target] [centred|near the middle of the view|in the picture]",
+                            "watch [where|which way] [they|the target] [go|goes|head|heads]")
+            gap = self.pick("stay [about|some|roughly] two metres behind", "[hang|keep|hold] back [a little|two "
+                            "metres|a couple of metres]", "[never|not] [crowd|bump into|rush up on] them",
+                            "match [their|the target's] pace", "wait when they [wait|pause|stop]",
+                            "follow [their|the target's] route [closely|step by step|]")
+            first, second = (see, gap) if self.maybe() else (gap, see)
+            line = self.pick("[My job|The task|What I must do] [has|comes in] two parts: {a}, and {b}.",
+                             "[Two|A pair of] subgoals: {a} and {b}.", "[The|My] plan: {a}, then {b}.",
+                             "[To follow well|Following here] [means|I need] to {a} and {b}.",
+                             "[First|Above all], {a}; [second|besides|also], {b}.").format(a=first, b=second)
             if self.f.distractor_distance < 3.0 and self.maybe(0.7):
                 line += self.pick(" Look-alikes are [near|close|about], so I check the clothes before I move.",
                                   " With look-alikes around, the trousers are what I go by.")
