@@ -89,7 +89,7 @@ _PERCEPTION = re.compile(r"\b(see|seen|view|frame|sight|visible|notice|spot|in f
 _DECOMPOSITION = re.compile(r"\b(usually|often|typically|tends? to|likely|likeliest|most (homes|flats|apartments)|"
                             r"normally|more often than not|i'?d look for|i would look for|best place|experience says|"
                             r"(goes|lives) in|first\b.*\bthen|"
-                            r"subgoals?|to follow well|following here|above all|first,|usual layout|common sense|"
+                            r"subgoals?|to follow well|following here|above all|first(?=,)|usual layout|common sense|"
                             r"expect|bet on|belongs|rarely|seldom|deserves|"
                             r"gain little|win little|poor bet|"
                             r"plan|step one|two (parts|things)|all that is left|search is over|once i|any room|"
