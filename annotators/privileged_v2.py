@@ -46,7 +46,10 @@ _ALTERNATIVES = re.compile(r"\[([^\[\]]*)\]")  # "[a|b|]" in a clause: one of a,
 _LEADS = ("Right now", "At the moment", "From where I am", "In this frame", "As I look around", "For now",
           "At this point", "From this spot", "Just now", "In the current view", "As things stand", "Taking stock",
           "Checking again", "On balance", "Seen from here", "At a glance", "So far", "To be sure", "Meanwhile",
-          "This time")
+          "This time", "Now", "Looking again", "From my position", "On this step", "Having looked", "As it happens",
+          "Put simply", "In short", "Before moving", "With a quick look", "Carefully",
+          "In my view", "For the record", "On reflection", "First of all", "For what it is worth", "By the look of it",
+          "Noted", "Scanning the scene")
 # phrase-level variants applied across a text, each occurrence drawn on its own: contractions and synonyms
 _VARIANTS = (
     (re.compile(r"\bI am(?= [a-z])"), ("I am", "I'm")),
@@ -458,7 +461,21 @@ class _Writer:
                                 " ([the|that|with the] {o} [is|sits|stands] {side})",
                                 ", [using|with|taking] the {o} {side} as a [landmark|reference|marker]").format(
                 o=f"{landmark.color} {self.noun(landmark.category)}".strip(), side=self.side(landmark))
-        return f"Decision: {m}, {reason}."
+        said = self._reason_sentence(reason) if self.maybe() else ""
+        return f"{said} Decision: {m}." if said else f"Decision: {m}, {reason}."
+
+    def _reason_sentence(self, reason: str) -> str:
+        """The reason as a sentence of its own before a bare decision line ("" when it does not read as one)."""
+        word, _, rest = reason.partition(" ")
+        if word == "to":
+            return self.pick("I [need|want|mean|have] to {r}.", "[The aim|My aim|The idea] is to {r}.",
+                             "What I want [now|next|] is to {r}.").format(r=rest)
+        if word in ("because", "since", "as"):
+            return self.pick("[The reason|Why]: {r}.", "[This is|It is] [because|simply that] {r}.",
+                             "[After all|Clearly|Here], {r}.").format(r=rest)
+        if word.endswith("ing"):
+            return self.pick("I am {r}.", "[Next|Now|So] I am {r}.").format(r=reason)
+        return ""
 
     def _reason(self) -> str:
         m, f = self.r.manoeuvre, self.f

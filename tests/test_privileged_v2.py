@@ -73,7 +73,7 @@ def test_every_text_passes_every_filter_and_states_the_facts() -> None:
 
 def test_the_four_parts_are_there() -> None:
     for request in _requests():
-        parts = four_parts(write(request))
+        parts = four_parts(parse_response(write(request)).think)  # the audit reads the reasoning alone
         assert parts["perception"] and parts["decomposition"] and parts["visited"] and parts["action"], write(request)
 
 
