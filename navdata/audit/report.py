@@ -29,7 +29,7 @@ def choose_samples(audits: Sequence[Audit], n: int, seed: int) -> list[list[Anno
     """`n` kept annotations of the first dataset (seeded); for a second dataset the same steps where it
     annotated them too (two annotators on one recipe show the same step side by side), else its own picks."""
     first = [a for a in audits[0].views if a.kept]
-    picked = random.Random(seed).sample(first, min(n, len(first)))
+    picked = _stratified(first, audits[0].dataset.rows, n, random.Random(seed))
     out = [picked]
     for other in audits[1:]:
         by_id = {other.dataset.rows[a.index]["sample_id"]: a for a in other.views}
@@ -38,8 +38,25 @@ def choose_samples(audits: Sequence[Audit], n: int, seed: int) -> list[list[Anno
             out.append([v for v in same if v is not None])
         else:
             own = [a for a in other.views if a.kept]
-            out.append(random.Random(seed).sample(own, min(n, len(own))))
+            out.append(_stratified(own, other.dataset.rows, n, random.Random(seed)))
     return out
+
+
+def _stratified(views: Sequence[AnnotationView], rows: Sequence[dict[str, Any]], n: int,
+                rng: random.Random) -> list[AnnotationView]:
+    """`n` views spread over (task, first trigger) strata, one from each in turn, so that rare tasks and
+    decisions are read too; in row order."""
+    strata: dict[tuple[str, str], list[AnnotationView]] = {}
+    for view in views:
+        row = rows[view.index]
+        strata.setdefault((row["task"], (row["think_triggers"] or ["-"])[0]), []).append(view)
+    pools = [rng.sample(strata[k], len(strata[k])) for k in sorted(strata)]
+    picked: list[AnnotationView] = []
+    while len(picked) < min(n, len(views)):
+        for pool in pools:
+            if pool and len(picked) < n:
+                picked.append(pool.pop())
+    return sorted(picked, key=lambda v: v.index)
 
 
 # --- page pieces ----------------------------------------------------------------------------------------------
@@ -269,6 +286,27 @@ def _teaching_section(audits: Sequence[Audit]) -> str:
     return _section("teaching", "Reasoning that teaches", _columns(audits, cell))
 
 
+GALLERY_PHOTOS = 24
+
+
+def _gallery_section(audits: Sequence[Audit]) -> str:
+    """The imagenav goal photos (the first few episodes), so a reader can judge what the reasoning compares with."""
+
+    def cell(_: int, a: Audit) -> str:
+        ds = a.dataset
+        ids = [e for e, ep in sorted(ds.episodes.items()) if ep["task"] == "imagenav"][:GALLERY_PHOTOS]
+        tiles = []
+        for episode_id in ids:
+            photo = ds.goal_image(episode_id)
+            if photo is not None:
+                tiles.append(f'<figure class="frame goal"><img alt="goal photo" src="{data_uri("image/jpeg", photo)}">'
+                             f"<figcaption>{e(episode_id[-12:])} · {e(ds.episodes[episode_id]['goal_category'])}"
+                             "</figcaption></figure>")
+        return f'<div class="frames">{"".join(tiles)}</div>' if tiles else '<p class="muted">No imagenav episodes.</p>'
+
+    return _section("gallery", "Imagenav goal photos", _columns(audits, cell))
+
+
 def _ratings_section(ratings: dict[str, Any] | None) -> str:
     if ratings is None:
         return ""
@@ -408,6 +446,7 @@ def render(audits: Sequence[Audit], samples: Sequence[Sequence[AnnotationView]],
 {_drops_section(audits)}
 {_text_section(audits)}
 {_teaching_section(audits)}
+{_gallery_section(audits)}
 {_samples_section(audits, samples, frames)}
 <script type="application/json" id="{FIGURES_ID}">{payload}</script>
 </main></body></html>
