@@ -55,3 +55,17 @@ def test_contradiction_counts() -> None:
     figures = contradiction_figures(list(zip(texts, rows, strict=True)))
     assert figures == {"texts": 3, "with_any": 2, "stop_goal_not_visible": 1, "stop_wording_on_non_stop": 1,
                        "room_claim_empty_view": 1}
+
+
+def test_samples_spread_over_task_and_trigger() -> None:
+    import random
+
+    from navdata.audit.dataset import AnnotationView
+    from navdata.audit.report import _stratified
+
+    rows = [{"task": t, "think_triggers": [g]} for t in ("objectnav", "track") for g in ("stop", "branch")
+            for _ in range(25)]
+    views = [AnnotationView(i, True, "x", "y", "forward") for i in range(len(rows))]
+    picked = _stratified(views, rows, 4, random.Random(0))
+    assert len({(rows[v.index]["task"], rows[v.index]["think_triggers"][0]) for v in picked}) == 4
+    assert _stratified(views, rows, 4, random.Random(0)) == picked
