@@ -139,3 +139,18 @@ def test_the_room_seen_through_a_doorway_is_not_the_room_stood_in() -> None:
         assert summary.startswith(("room 0", "in room 0", "saw", "spotted")) and "lamp" in summary
         assert re.search(r"lamp[^;]* room 1\b", summary), summary  # the lamp is noted with its own room
         assert "room 1" in parse_response(text).think.lower()
+
+
+def test_the_v3_template_asks_for_the_four_parts_and_its_answers_parse() -> None:
+    from annotators.prompt import PromptTemplate
+
+    request = _requests()[12]
+    template = PromptTemplate.load("nav_adacot_v3")
+    assert template.hash != PromptTemplate.load("nav_adacot_v2").hash
+    prompt = template.compose(request, frames=2, hints=True)
+    text = prompt.before_images + prompt.after_images
+    for part in ("Perception", "Task decomposition", "Visited locations", "Next action", '"wait"', "bedroom 3"):
+        assert part in text
+    answer = ("<think>I see a red chair ahead. Goal: visible. Decision: forward, toward the chair.</think>"
+              "<summary>Room 1: a red chair.</summary>")
+    assert parse_response(answer).decision == "forward"
