@@ -47,9 +47,8 @@ _LEADS = ("Right now", "At the moment", "From where I am", "In this frame", "As 
           "At this point", "From this spot", "Just now", "In the current view", "As things stand", "Taking stock",
           "Checking again", "On balance", "Seen from here", "At a glance", "So far", "To be sure", "Meanwhile",
           "This time", "Now", "Looking again", "From my position", "On this step", "Having looked", "As it happens",
-          "Put simply", "In short", "Before moving", "With a quick look", "Carefully",
-          "In my view", "For the record", "On reflection", "First of all", "For what it is worth", "By the look of it",
-          "Noted", "Scanning the scene")
+          "Put simply", "In short", "Before moving", "With a quick look", "In my view", "For the record",
+          "On reflection", "By the look of it", "Scanning the scene")
 # phrase-level variants applied across a text, each occurrence drawn on its own: contractions and synonyms
 _VARIANTS = (
     (re.compile(r"\bI am(?= [a-z])"), ("I am", "I'm")),
@@ -339,7 +338,7 @@ class _Writer:
             # two subgoals, each from its own bank, in either order
             see = self.pick("keep the target in [view|sight|frame]", "[never|not] lose sight of [them|the target]",
                             "keep [them|the target] [centred|near the middle of the view|in the picture]",
-                            "watch [where|which way] [they|the target] [go|goes|head|heads]")
+                            "watch [where|which way] [they go|they head|the target goes|the target heads]")
             gap = self.pick("stay [about|some|roughly] two metres behind", "[hang|keep|hold] back [a little|two "
                             "metres|a couple of metres]", "[never|not] [crowd|bump into|rush up on] them",
                             "match [their|the target's] pace", "wait when they [wait|pause|stop]",
