@@ -4,6 +4,7 @@ checkpoints driven in closed loop by `navdata eval`, one-line failures, and pret
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 from pathlib import Path
@@ -285,3 +286,15 @@ def test_large_trains_a_tiny_random_qwen2_vl_with_its_own_vision_tower(built: Pa
     policy.reset(EpisodeContext("objectnav", "Find the sofa.", 0.5))
     frame = np.random.default_rng(0).integers(0, 255, (64, 64, 3), dtype=np.uint8)
     assert policy.act([Observation(0, 0.0, frame)], "Find the sofa.").trajectory.shape == (8, 3)
+
+
+def test_torchrun_ddp_with_two_gloo_ranks_trains_and_checkpoints_once(built: Path, tmp_path: Path) -> None:
+    run = tmp_path / "ddp"
+    torchrun = Path(sys.executable).with_name("torchrun")
+    proc = subprocess.run([str(torchrun), "--nproc_per_node", "2", "-m", "navdata.cli", "train", "--preset", "tiny",
+                           "--data", str(built), "--out", str(run), "--quiet"], capture_output=True, text=True,
+                          timeout=300, env={**os.environ, "OMP_NUM_THREADS": "1"})
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000002", "000004", "last"]
+    lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
+    assert [x["step"] for x in lines] == [1, 2, 3, 4]  # rank 0 alone writes the log
