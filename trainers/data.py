@@ -24,7 +24,7 @@ from datasets import Image, List, load_dataset
 from torch.utils.data import Dataset, Sampler
 
 from trainers.config import HistoryConfig, TrainConfig
-from trainers.tokenizer import ACTION, BOS, EOS, FRAME, GOAL, INSTRUCTION, MEMORY, THINK_OFF, encode, special_ids
+from trainers.tokenizer import ACTION, BOS, EOS, INSTRUCTION, MEMORY, THINK_OFF, encode, special_ids
 
 MAX_INSTRUCTION_TOKENS = 48
 _STEP_META = ("episode_id", "step", "timestamp", "task", "instruction", "memory", "target_text", "trajectory", "stop")
@@ -229,9 +229,6 @@ class PromptBuilder:
         resolution after its `<goal>` token, the current frame (age 0, last) at full resolution."""
         history = sum(1 + history_side(a, self.cfg.history) ** 2 for a in ages[:-1])
         return history + 1 + full_side**2 + ((1 + full_side**2) if goal else 0)
-
-    def layout_ids(self) -> tuple[int, int]:
-        return self.ids[GOAL], self.ids[FRAME]
 
 
 class NavDataset(Dataset):
