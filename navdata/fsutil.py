@@ -387,3 +387,20 @@ def claim_output(out: Path, command: str, *, subfolders: Iterable[str] = ()) -> 
         record = {"tool": "navdata", "command": command}
         _write_record(out, record)
     return OwnedOutput(out, command, lock, created, fresh, record)
+
+
+def claim_replaceable(out: Path, command: str, outputs: Iterable[str], *, subfolders: Iterable[str] = (),
+                      overwrite: bool = False) -> OwnedOutput:
+    """`claim_output` for a command that writes its whole output in one go (no resume): a folder holding an
+    earlier output (any of `outputs`, or another command's record) is refused unless `overwrite`, which removes
+    what navdata wrote there first."""
+    owned = claim_output(out, command, subfolders=subfolders)
+    earlier = [name for name in outputs if (out / name).exists()]
+    if earlier or owned.record.get("command") != command:
+        if not overwrite:
+            owned.release()
+            raise OutputRefused(f"{out}: holds an earlier navdata output ({', '.join(earlier) or 'another command'})"
+                                "; choose an empty --out or pass --overwrite (which replaces only what navdata "
+                                "wrote)")
+        owned.reset(command)
+    return owned

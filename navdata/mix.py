@@ -35,8 +35,8 @@ from datasets import Features, Image, List, Value
 from navdata.fsutil import (
     OutputRefused,
     OwnedOutput,
-    claim_output,
     claim_path,
+    claim_replaceable,
     remove_written,
     sha256_file,
     write_json_atomic,
@@ -445,16 +445,10 @@ def _prepare_out(out: Path, overwrite: bool) -> OwnedOutput:
     """Claim `out` (lock held); an earlier output in it is replaced only with `overwrite`, and only what navdata
     wrote there."""
     try:
-        owned = claim_output(out, "mix", subfolders=(DATA_DIR, "ledger", _WORK))
+        owned = claim_replaceable(out, "mix", (DATA_DIR, "ledger", MANIFEST, "README.md"),
+                                  subfolders=(DATA_DIR, "ledger", _WORK), overwrite=overwrite)
     except OutputRefused as error:
         raise MixError(str(error)) from None
-    earlier = [n for n in (DATA_DIR, "ledger", MANIFEST, "README.md") if (out / n).exists()]
-    if earlier or owned.record.get("command") != "mix":
-        if not overwrite:
-            owned.release()
-            raise MixError(f"{out}: holds an earlier navdata output ({', '.join(earlier) or 'another command'}); "
-                           "choose an empty --out or pass --overwrite (which replaces only what navdata wrote)")
-        owned.reset("mix")
     remove_written(out, under=_WORK)  # staging a killed mix left
     return owned
 

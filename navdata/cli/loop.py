@@ -15,14 +15,15 @@ def run_loop_command(args: argparse.Namespace) -> int:
     spec, recipe = load_loop(args.loop)
     report = run_loop(spec, recipe, Path(args.out).resolve(), progress=not args.quiet)
     for row in report["rounds"]:
-        figures = "  ".join(f"{task} " + " ".join(f"{k}={v:.3f}" for k, v in f.items() if k != "episodes")
-                            for task, f in row["eval"].items())
-        print(f"  round {row['round']}: {figures}  kept {row['collected']['kept_episodes']} episodes")
-    final = report["final_eval"]["figures"]
-    print("  final:   " + "  ".join(f"{task} " + " ".join(f"{k}={v:.3f}" for k, v in f.items() if k != "episodes")
-                                   for task, f in final.items()))
+        print(f"  round {row['round']}: {_figures(row['eval'])}  kept {row['collected']['kept_episodes']} episodes")
+    print(f"  final:   {_figures(report['final_eval']['figures'])}")
     print(f"  report   {Path(args.out) / 'report.html'}")
     return 0
+
+
+def _figures(by_task: dict) -> str:
+    return "  ".join(f"{task} " + " ".join(f"{k}={v:.3f}" for k, v in f.items() if k != "episodes")
+                     for task, f in by_task.items())
 
 
 def register(subparsers: argparse._SubParsersAction) -> None:

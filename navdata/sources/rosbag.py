@@ -39,8 +39,8 @@ from navdata.execution.units import GivenEpisodes
 from navdata.fsutil import (
     OutputRefused,
     OwnedOutput,
-    claim_output,
     claim_path,
+    claim_replaceable,
     remove_written,
     sha256_file,
 )
@@ -324,20 +324,13 @@ def _prepare_out(out: Path, overwrite: bool) -> tuple[OwnedOutput, Path]:
     """Claim `out` (lock held) and name this run's staging folder; an earlier ingestion's output is replaced only
     with `overwrite`, and only what navdata wrote; staging folders a killed run left are removed."""
     try:
-        owned = claim_output(out, "ingest-rosbag", subfolders=("data", "episodes", "ledger"))
+        owned = claim_replaceable(out, "ingest-rosbag", _OUTPUTS, subfolders=("data", "episodes", "ledger"),
+                                  overwrite=overwrite)
     except OutputRefused as error:
         raise IngestError(str(error)) from None
-    present = sorted(p.name for p in out.iterdir())
-    for name in present:
+    for name in sorted(p.name for p in out.iterdir()):
         if name.startswith(_TMP_PREFIX):
             remove_written(out, under=name)  # a staging folder is ours only if the write log says so
-    earlier = [n for n in _OUTPUTS if (out / n).exists()]
-    if earlier or owned.record.get("command") != "ingest-rosbag":
-        if not overwrite:
-            owned.release()
-            raise IngestError(f"{out}: holds an earlier navdata output ({', '.join(earlier) or 'another command'}); "
-                              "choose an empty --out or pass --overwrite (which replaces only what navdata wrote)")
-        owned.reset("ingest-rosbag")
     tmp = out / f"{_TMP_PREFIX}{os.getpid()}"
     claim_path(tmp, tree_pattern=".*")  # the staging folder is wholly ours: its name is this run's
     return owned, tmp
