@@ -10,6 +10,7 @@ from typing import Any, Protocol
 
 import numpy as np
 
+from sim.builtin import BUILTIN_POLICIES
 from sim.registry import Registry
 
 
@@ -47,9 +48,7 @@ class Policy(Protocol):
 
 # factory(rollout_config, seed, **options) -> Policy; the rollout config is sim.config.RolloutConfig
 PolicyFactory = Callable[..., Policy]
-# the simulator's own policies, by the module that registers them (imported on first lookup, not here)
-POLICIES: Registry[PolicyFactory] = Registry("policy", {"expert": "sim.evaluate", "random": "sim.evaluate",
-                                                        "explore": "sim.evaluate"})
+POLICIES: Registry[PolicyFactory] = Registry("policy", BUILTIN_POLICIES)
 
 
 def register_policy(name: str, factory: PolicyFactory) -> None:
