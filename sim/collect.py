@@ -13,14 +13,17 @@ After a takeover the expert drives to the end; the learner is not asked again.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Callable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
+from typing import TYPE_CHECKING
 
 import numpy as np
 
 from sim.policy import Action, EpisodeContext, Observation, Policy
 from sim.records import Episode, Pose, Step
+
+if TYPE_CHECKING:  # sim.evaluate imports this module
+    from sim.evaluate import EpisodeTrace
 
 COLLECT_MODES = ("hybrid", "naive", "expert")  # hybrid: learner, expert takes over; naive: learner alone
 
@@ -95,7 +98,7 @@ class Supervisor:
         return action, label, "policy"
 
 
-def trace_episode(trace, split: str = "train", camera: str = "habitat", step_dt: float = 0.5) -> Episode:
+def trace_episode(trace: EpisodeTrace, split: str = "train", camera: str = "habitat", step_dt: float = 0.5) -> Episode:
     """A collected episode as the build consumes it: each step's trajectory and stop are the expert's label at
     that state, and the episode ends at the first step where the expert says stop (later steps only overshoot)."""
     steps: list[Step] = []
@@ -108,7 +111,7 @@ def trace_episode(trace, split: str = "train", camera: str = "habitat", step_dt:
         if stop:
             break
     spec = trace.spec
-    goal = spec.goal if trace.goal_image is None else _with_image(spec.goal, trace.goal_image)
+    goal = spec.goal if trace.goal_image is None else replace(spec.goal, goal_image=trace.goal_image)
     return Episode(
         episode_id=f"{spec.episode_id}-{trace.kind}", task=spec.task, task_split=spec.task_split,
         scene_id=trace.scene_id, scene_seed=trace.scene_seed, split=split, instruction=spec.instruction, goal=goal,
@@ -117,13 +120,3 @@ def trace_episode(trace, split: str = "train", camera: str = "habitat", step_dt:
               "expert_steps": sum(s.actor == "expert" for s in steps), "policy_steps": sum(s.actor == "policy"
                                                                                           for s in steps)},
     )
-
-
-def _with_image(goal, image: np.ndarray):
-    from dataclasses import replace
-
-    return replace(goal, goal_image=image)
-
-
-def path_length(poses: Sequence[Pose]) -> float:
-    return float(sum(math.hypot(b.x - a.x, b.y - a.y) for a, b in zip(poses, poses[1:], strict=False)))
