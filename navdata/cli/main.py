@@ -66,7 +66,8 @@ def run_eval(args: argparse.Namespace) -> int:
             raise ValueError(f"--out {args.out}: is a directory")
         if not out.resolve().parent.is_dir():
             raise ValueError(f"--out {args.out}: output directory does not exist: {out.resolve().parent}")
-    cfg = RolloutConfig(camera=args.camera, width=args.resolution, height=args.resolution)
+    cfg = RolloutConfig(camera=args.camera, width=args.resolution, height=args.resolution,
+                        max_steps=args.max_steps)
     evaluator = Evaluator(cfg, _scene_config(args))  # validates the flags before any work starts
     policy = make_policy(args.policy, cfg, args.seed, **policy_options(args))
     started = time.perf_counter()
@@ -77,7 +78,8 @@ def run_eval(args: argparse.Namespace) -> int:
     figures = aggregate(results)
     elapsed = time.perf_counter() - started
     record = {"policy": args.policy, "task": args.task, "split": args.split, "seed": args.seed,
-              "camera": args.camera, "resolution": args.resolution, "aggregate": figures,
+              "camera": args.camera, "resolution": args.resolution, "max_steps": args.max_steps,
+              "aggregate": figures,
               "episodes": result_records(results), "seconds": round(elapsed, 2)}
     if hasattr(policy, "summary"):  # a learned policy's own figures (inference time, think rate)
         record["policy_stats"] = policy.summary()
@@ -110,6 +112,7 @@ def build_parser() -> argparse.ArgumentParser:
     from navdata.cli.loop import register as register_loop_command
     from navdata.cli.train import add_eval_flags, register_checkpoint_policy
     from navdata.cli.train import register as register_train_command
+    from sim.config import RolloutConfig
     from sim.mjcf import CAMERA_PRESETS
     from sim.policy import POLICIES
     from sim.records import TASK_SPLITS, TASKS
@@ -144,6 +147,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--camera", choices=tuple(CAMERA_PRESETS), default="habitat", help="camera preset")
     ev.add_argument("--resolution", type=_resolution, default=224, help="square frame size in pixels")
     ev.add_argument("--out", default=None, help="write per-episode records and aggregates to this JSON file")
+    ev.add_argument("--max-steps", type=_positive, default=RolloutConfig.max_steps, metavar="N",
+                    help=f"step cap per episode, below the benchmark's own (default {RolloutConfig.max_steps}); "
+                    "a lower cap makes failing learners cheaper to evaluate and changes only episodes that reach it")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     add_eval_flags(ev)
     _add_scene_flags(ev)
