@@ -28,6 +28,7 @@ from sim.tasks import EXPERTS
 
 THINK_TRIGGERS = (
     "episode_start",
+    "recovery",
     "goal_first_visible",
     "new_room",
     "revisit",

@@ -1,12 +1,12 @@
 """Adaptive think selection: which steps of an episode get `<think_on>`.
 
-Think where a decision is made (the start, a branch, a new room, a doorway, the goal first seen, a revisit, the next
-room a search picks, the target lost or a look-alike close), rarely on straight runs, and rarely on the stop. The
-recipe's `target_ratio` holds over the build, not per episode: a `ThinkBudget` carries the surplus or shortfall from
-one episode to the next (one budget per work unit, so the choice does not depend on the number of workers), and each
-episode's share follows how many decisions it holds. Decision-rich episodes think more, straight ones less. Ties are
-broken by a seeded hash, so the selection is deterministic; with `fill_to_target` a shortfall is filled with the steps
-farthest from any selected step (trigger `interval`).
+Think where a decision is made (the start, a recovery, a branch, a new room, a doorway, the goal first seen, a
+revisit, the next room a search picks, the target lost or a look-alike close), rarely on straight runs, and rarely on
+the stop. The recipe's `target_ratio` holds over the build, not per episode: a `ThinkBudget` carries the surplus or
+shortfall from one episode to the next (one budget per work unit, so the choice does not depend on the number of
+workers), and each episode's share follows how many decisions it holds. Decision-rich episodes think more, straight
+ones less. Ties are broken by a seeded hash, so the selection is deterministic; with `fill_to_target` a shortfall is
+filled with the steps farthest from any selected step (trigger `interval`).
 """
 
 from __future__ import annotations
@@ -41,6 +41,8 @@ def fired_triggers(steps: Sequence[Step], task: str, distractor_close_m: float) 
         tracking = task == "track"
         names = {
             "episode_start": i == 0,
+            # closed-loop collection: the expert takes the drive back from a stuck or failing learner
+            "recovery": prev is not None and step.actor == "expert" and steps[i - 1].actor == "policy",
             "goal_first_visible": facts.goal_visible and not goal_seen,
             "new_room": room_changed and facts.room_id not in prev.rooms_visited,
             "revisit": room_changed and facts.room_id in prev.rooms_visited,

@@ -33,6 +33,18 @@ def test_the_search_picking_its_next_room_is_a_decision() -> None:
                                                                          1.5))
 
 
+def test_the_expert_taking_over_is_a_recovery_decision() -> None:
+    episode = make_episode(steps=20)  # collected in closed loop: the learner drives, the expert takes over at 7
+    for i, step in enumerate(episode.steps):
+        step.actor = "policy" if i < 7 else "expert"
+    fired = fired_triggers(episode.steps, "objectnav", 1.5)
+    assert [i for i, names in enumerate(fired) if "recovery" in names] == [7]
+    assert not any("recovery" in names for names in fired_triggers(make_episode(steps=20).steps, "objectnav", 1.5))
+    chosen = select_think_steps(episode.steps, "objectnav", episode.episode_id, ThinkSpec(target_ratio=0.1,
+                                fill_to_target=False), seed=0)
+    assert chosen[7].selected and "recovery" in chosen[7].triggers
+
+
 def test_tracking_triggers() -> None:
     episode = make_episode(task="track", steps=10)
     steps = episode.steps
