@@ -10,7 +10,9 @@ Each round r, in `OUT/round-<r>/`:
    (DAgger), and records who drove. The episodes are built like any build (think selection, annotator, filters,
    memory, shards) from the loop's labelling recipe, with the round's provenance in the manifest;
 3. `train/`: post-training from the current checkpoint (its weights, optimiser, schedule and tokenizer) on the
-   original shards plus every round's collected shards so far, by SFT, for `train.steps_per_round` more steps;
+   original shards plus every round's collected shards so far, for `train.steps_per_round` more steps: by SFT, or
+   with `train.rl_lambda` > 0 by (1 - lambda) SFT + lambda PPO-clip (trainers.rl) on this round's learner steps,
+   which the learner drove with trajectories sampled from its Gaussian head (evaluation always drives the mean);
 4. `round.json`: the round's figures; its checkpoint starts the next round.
 Every stage writes its result last and atomically, so rerunning the same command after a kill resumes: finished
 stages are reused, a killed build or training resumes, and a killed evaluation or collection runs again (both are
@@ -29,7 +31,7 @@ from tqdm import tqdm
 
 from navdata.fsutil import OutputRefused, claim_output, read_text_capped, write_json_atomic, write_text_atomic
 from navdata.recipe import MAX_CONFIG_BYTES, RecipeError, load_yaml, parse_config, parse_recipe
-from sim.collect import COLLECT_MODES, TakeoverRules
+from sim.collect import COLLECT_MODES, RewardRules, TakeoverRules
 from sim.records import TASKS
 
 EVAL_SEED_BASE = 900_000
@@ -45,6 +47,7 @@ class CollectSpec:
     episodes: dict[str, int] = field(default_factory=lambda: {"objectnav": 8})  # per task, per round
     scene_base: int = 100_000
     takeover: TakeoverRules = field(default_factory=TakeoverRules)
+    rewards: RewardRules = field(default_factory=RewardRules)  # the RL term's rewards (train.rl_lambda > 0)
 
     def __post_init__(self) -> None:
         if self.mode not in COLLECT_MODES:
@@ -71,13 +74,22 @@ class EvalSpec:
 class PostTrainSpec:
     steps_per_round: int = 100
     episodes_per_source: int = 0  # a seeded subset of each dataset's train episodes (0: all), as train_episodes
-    rl_lambda: float = 0.0  # the paper's RL weight (0.01); the PPO term is not built yet, so only 0 is accepted
+    rl_lambda: float = 0.0  # the RL term's weight (the paper: 0.01); 0: SFT only
+    rl_clip: float = 0.2  # PPO's epsilon
+    rl_max_std: float = 0.05  # cap on the trajectory Gaussian's std when sampling and in the PPO log-probabilities
+    rl_batch_size: int = 0  # RL rows per micro-batch beside the SFT rows (0: the checkpoint's batch size)
 
     def __post_init__(self) -> None:
         if self.steps_per_round < 1:
             raise ValueError("steps_per_round: must be >= 1")
-        if self.rl_lambda != 0.0:
-            raise ValueError("rl_lambda: the PPO-clip term is not implemented; post-training is SFT (0.0)")
+        if not 0.0 <= self.rl_lambda <= 1.0:
+            raise ValueError("rl_lambda: must be in [0, 1] (0: SFT only; the paper: 0.01)")
+        if not 0.0 < self.rl_clip < 1.0:
+            raise ValueError("rl_clip: must be in (0, 1)")
+        if not self.rl_max_std > 0.0:
+            raise ValueError("rl_max_std: must be > 0")
+        if self.rl_batch_size < 0:
+            raise ValueError("rl_batch_size: must be >= 0")
 
 
 @dataclass(frozen=True)
@@ -107,6 +119,14 @@ class LoopSpec:
     def __post_init__(self) -> None:
         if not 1 <= self.rounds <= 100:
             raise ValueError("rounds: must be in [1, 100]")
+        if self.train.rl_lambda and self.collect.mode == "expert":
+            raise ValueError("train.rl_lambda: > 0 needs collect.mode hybrid or naive (expert collection has no "
+                             "learner steps)")
+
+    @property
+    def sampling(self) -> bool:
+        """Whether the learner samples its trajectories in collection (the RL term is on)."""
+        return self.train.rl_lambda > 0
 
 
 def load_loop(path: str | Path) -> tuple[LoopSpec, Any]:
@@ -149,6 +169,19 @@ def _policy(checkpoint: Path, cfg: Any, seed: int) -> Any:
     return checkpoint_policy(cfg, seed, checkpoint=str(checkpoint))
 
 
+def _learner(checkpoint: Path, cfg: Any, spec: LoopSpec, round_index: int, task: str) -> Any:
+    """The collecting learner: the checkpoint's mean, or with the RL term its samples (seeded by loop seed, round and
+    task, so a rerun collects the same)."""
+    if not spec.sampling:
+        return _policy(checkpoint, cfg, spec.seed)
+    import numpy as np
+
+    from trainers.rl import SamplingPolicy
+
+    seed = int(np.random.SeedSequence([spec.seed, round_index, TASKS.index(task)]).generate_state(1)[0])
+    return SamplingPolicy(checkpoint, spec.train.rl_max_std, seed)
+
+
 def evaluate_checkpoint(checkpoint: Path, spec: LoopSpec, progress: bool) -> dict[str, Any]:
     """Closed-loop figures per task on the evaluation apartments (the same episodes every round), and the
     per-episode records under `episodes`."""
@@ -181,24 +214,27 @@ def collect_round(checkpoint: Path, spec: LoopSpec, round_index: int, progress: 
         supervisor = Supervisor(ExpertPolicy(cfg), spec.collect.mode, spec.collect.takeover)
         with tqdm(total=n, desc=f"collect {task} ({spec.collect.mode})", unit="ep", disable=not progress) as bar:
             results = Evaluator(cfg, trace=True).run(
-                _policy(checkpoint, cfg, spec.seed), task, n, round_index, scene_base=scene_base,
+                _learner(checkpoint, cfg, spec, round_index, task), task, n, round_index, scene_base=scene_base,
                 supervisor=supervisor, progress=lambda r: bar.update(1))
         seeds = {r.trace.scene_seed for r in results}
         if max(seeds) >= EVAL_SEED_BASE:  # never: CollectSpec bounds scene_base, and rounds are at most 100
             raise LoopError(f"collection reached evaluation apartment {max(seeds)}")
         takeovers: dict[str, int] = {}
         actors = {"policy": 0, "expert": 0}
-        kept = [trace_episode(r.trace, camera=cfg.camera, step_dt=cfg.step_dt) for r in results if r.success >= 1.0]
+        kept = [trace_episode(r.trace, camera=cfg.camera, step_dt=cfg.step_dt, rewards=spec.collect.rewards,
+                              success=True) for r in results if r.success >= 1.0]
         for result in results:
             reason = result.trace.takeover_reason
             if reason:
                 takeovers[reason] = takeovers.get(reason, 0) + 1
+        rl_steps = 0
         for episode in kept:
             for step in episode.steps:
                 actors[step.actor] += 1
+                rl_steps += step.learner is not None
         episodes += kept
         facts[task] = {"episodes": n, "kept": len(kept), "takeovers": dict(sorted(takeovers.items())),
-                       "steps_by_actor": actors, "scene_base": scene_base}
+                       "steps_by_actor": actors, "rl_steps": rl_steps, "scene_base": scene_base}
     return episodes, facts
 
 
@@ -215,18 +251,33 @@ def _prepare_run(run: Path, parent: Path) -> None:
     staging.replace(run)
 
 
-def post_train(parent: Path, data: list[str], run: Path, spec: PostTrainSpec, progress: bool) -> Path:
-    """SFT from `parent` (weights, optimiser, schedule, tokenizer) for `spec.steps_per_round` more steps."""
-    from trainers.config import from_dict
+def post_train(parent: Path, data: list[str], run: Path, spec: PostTrainSpec, progress: bool,
+               rl_data: list[str] | None = None) -> Path:
+    """Post-training from `parent` (weights, optimiser, schedule, tokenizer) for `spec.steps_per_round` more steps:
+    SFT, plus the RL term on the learner steps of `rl_data` when given."""
+    from trainers.config import RLConfig, from_dict
     from trainers.train import train
 
     meta = json.loads((parent / "config.json").read_text())
     cfg = from_dict(meta["train_config"])
+    rl = RLConfig(spec.rl_lambda if rl_data else 0.0, spec.rl_clip, spec.rl_max_std, spec.rl_batch_size)
     cfg = type(cfg)(**{**cfg.__dict__, "max_steps": int(meta["step"]) + spec.steps_per_round,
-                       "time_budget_min": 0.0, "train_episodes": spec.episodes_per_source})
+                       "time_budget_min": 0.0, "train_episodes": spec.episodes_per_source, "rl": rl})
     _prepare_run(run, parent)
-    train(cfg, data, run, progress=progress)
+    try:
+        train(cfg, data, run, progress=progress, rl_data=rl_data or ())
+    except ValueError as error:  # the trainer's one-line errors (e.g. unusable data)
+        raise LoopError(f"post-training: {error}") from None
     return (run / "checkpoints" / "last").resolve()
+
+
+def rl_figures(run: Path) -> dict[str, float]:
+    """The RL term's logged parts averaged over the round's post-training (metrics.jsonl); empty without it."""
+    path = run / "metrics.jsonl"
+    lines = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
+    keys = sorted({k for line in lines for k in line if k.startswith("rl_") or k == "sft_loss"})
+    return {k: round(sum(line[k] for line in lines if k in line) / sum(k in line for line in lines), 5)
+            for k in keys}
 
 
 def run_loop(spec: LoopSpec, recipe: Any, out: Path, progress: bool = True) -> dict[str, Any]:
@@ -247,8 +298,8 @@ def run_loop(spec: LoopSpec, recipe: Any, out: Path, progress: bool = True) -> d
             raise LoopError(f"{out}: holds a navdata {owned.record.get('command')} output, not a loop")
         spec_path = out / "loop.json"
         recorded = _read_json(spec_path)
-        asked = {"spec": json.loads(json.dumps(spec, default=lambda o: o.__dict__)), "start": str(checkpoint)}
-        if recorded is not None and recorded != asked:
+        asked = {"spec": _plain(spec), "start": str(checkpoint)}
+        if recorded is not None and _with_defaults(recorded) != asked:
             raise LoopError(f"{out}: holds a loop with another spec or start; choose another --out")
         write_json_atomic(spec_path, asked)
         rounds: list[dict[str, Any]] = []
@@ -267,6 +318,18 @@ def run_loop(spec: LoopSpec, recipe: Any, out: Path, progress: bool = True) -> d
         write_json_atomic(out / "report.json", report)
         write_text_atomic(out / "report.html", report_html(report))
     return report
+
+
+def _plain(spec: LoopSpec) -> dict[str, Any]:
+    return json.loads(json.dumps(spec, default=lambda o: o.__dict__))
+
+
+def _with_defaults(recorded: dict[str, Any]) -> dict[str, Any]:
+    """A recorded loop.json read with today's defaults for fields it predates (so an older loop still resumes)."""
+    try:
+        return {**recorded, "spec": _plain(parse_config(recorded.get("spec"), LoopSpec))}
+    except RecipeError:
+        return recorded
 
 
 def _final_eval(spec: LoopSpec, checkpoint: Path, out: Path, progress: bool) -> dict[str, Any]:
@@ -293,18 +356,24 @@ def _round(spec: LoopSpec, recipe: Any, checkpoint: Path, folder: Path, r: int, 
             parent = json.loads((checkpoint / "config.json").read_text())
             provenance = {"round": r, "mode": spec.collect.mode, "parent_checkpoint": str(checkpoint),
                           "parent_step": parent.get("step"), "parent_data": parent.get("data"), "by_task": facts,
-                          "scene_seeds": sorted({e.scene_seed for e in episodes})}
+                          "scene_seeds": sorted({e.scene_seed for e in episodes}),
+                          "learner": ({"sampled": True, "max_std": spec.train.rl_max_std,
+                                       "rewards": spec.collect.rewards.__dict__} if spec.sampling
+                                      else {"sampled": False})}
             source = given(episodes, sections={"loop": provenance}, description={"from": "closed-loop collection"})
             steps = build(recipe, collected_dir, progress=progress, source=source).manifest["dataset"]["steps"]
         collected = {"kept_episodes": len(episodes), "steps": steps, "by_task": facts}
         write_json_atomic(folder / "collected.json", collected)
     kept = collected["kept_episodes"]
     data = [*spec.data, *buffers, *([str(collected_dir)] if kept else [])]
-    new_checkpoint = post_train(checkpoint, data, folder / "train", spec.train, progress)
+    rl_steps = sum(f.get("rl_steps", 0) for f in collected["by_task"].values())
+    rl_data = [str(collected_dir)] if spec.sampling and rl_steps else None  # this round's on-policy steps only
+    new_checkpoint = post_train(checkpoint, data, folder / "train", spec.train, progress, rl_data)
     summary = {"round": r, "checkpoint": str(new_checkpoint), "parent_checkpoint": str(checkpoint),
                "eval": evaluation["figures"],
                "collected": collected,
-               "buffer_datasets": len(data) - len(spec.data)}
+               "buffer_datasets": len(data) - len(spec.data),
+               "rl": {"steps": rl_steps, **rl_figures(folder / "train")} if spec.sampling else None}
     write_json_atomic(folder / "round.json", summary)
     return summary
 

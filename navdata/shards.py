@@ -52,6 +52,15 @@ STEP_FEATURES = Features({
     "annotator": Value("string"),
     "cot_dropped_reason": Value("string"),
     "actor": Value("string"),  # who drove the step: "expert", or "policy" in episodes collected in closed loop
+    # post-training's RL record, on steps a sampling learner drove in closed loop (null elsewhere): the trajectory
+    # it drove, its behaviour log-probability, the step's reward and discounted return, the memory and target text
+    # it acted on
+    "rl_action": List(List(Value("float32"), length=3)),
+    "rl_log_prob": Value("float32"),
+    "rl_reward": Value("float32"),
+    "rl_return": Value("float32"),
+    "rl_memory": Value("string"),
+    "rl_target_text": Value("string"),
 })
 EPISODE_FEATURES = Features({
     "episode_id": Value("string"),
@@ -93,6 +102,15 @@ def visible_categories(step: Step) -> list[str]:
     return list(dict.fromkeys(v.category for v in ranked))
 
 
+def rl_columns(step: Step) -> dict[str, Any]:
+    """The step's RL record as columns (nulls where no sampling learner drove)."""
+    r = step.learner
+    if r is None:
+        return dict.fromkeys(("rl_action", "rl_log_prob", "rl_reward", "rl_return", "rl_memory", "rl_target_text"))
+    return {"rl_action": np.asarray(r.trajectory, np.float32).tolist(), "rl_log_prob": r.log_prob,
+            "rl_reward": r.reward, "rl_return": r.ret, "rl_memory": r.memory, "rl_target_text": r.target_text}
+
+
 def step_table(item: EpisodeSamples, jpeg_quality: int) -> pa.Table:
     episode = item.episode
     rows = [
@@ -121,6 +139,7 @@ def step_table(item: EpisodeSamples, jpeg_quality: int) -> pa.Table:
             "annotator": s.annotator,
             "cot_dropped_reason": s.cot_dropped_reason,
             "actor": s.step.actor,
+            **rl_columns(s.step),
         }
         for s in item.samples
     ]

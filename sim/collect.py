@@ -9,6 +9,16 @@ Takeover rules, judged over the last `window` (k) steps, i.e. poses k steps apar
 - **failure** (goal tasks): the learner asks to stop farther from the goal than the success distance;
 - **timeout**: the learner has driven `timeout` steps.
 After a takeover the expert drives to the end; the learner is not asked again.
+
+Rewards (`RewardRules`), for each step t the learner drove with a sampled trajectory (a `SampledAction`):
+- goal tasks: `progress * (d_t - d_{t+1})`, d the geodesic distance to the goal at step t and at the next recorded
+  step (0 when there is none); tracking: `following` when the next step is a following step (target within
+  FOLLOW_DISTANCE and in view, as EVT-Bench's TR counts it);
+- minus `collision` when the move was blocked by an obstacle;
+- plus `success` on the learner's last driven step when the episode succeeded with no takeover (the learner's own
+  success).
+The return is `G_t = sum_k gamma^k r_{t+k}` over the learner's driven steps to the end of its part of the episode
+(the expert's part after a takeover earns the learner nothing). Expert-driven steps carry no reward.
 """
 
 from __future__ import annotations
@@ -19,8 +29,9 @@ from typing import TYPE_CHECKING
 
 import numpy as np
 
+from sim.metrics import FOLLOW_DISTANCE, MAX_VIEW_FRACTION, MIN_VIEW_FRACTION
 from sim.policy import Action, EpisodeContext, Observation, Policy
-from sim.records import Episode, Pose, Step
+from sim.records import Episode, LearnerStep, Pose, Step, StepFacts
 
 if TYPE_CHECKING:  # sim.evaluate imports this module
     from sim.evaluate import EpisodeTrace
@@ -54,6 +65,61 @@ class TakeoverRules:
         if path >= self.oscillation_path and reach[-1] < self.oscillation_net * path:
             return "oscillating"
         return ""
+
+
+@dataclass
+class SampledAction(Action):
+    """A learner's action drawn from its trajectory distribution: the behaviour log-probability of the trajectory,
+    and the memory and target text it acted on (what post-training needs to recompute that log-probability)."""
+
+    log_prob: float = 0.0
+    memory: str = ""
+    target_text: str = ""
+
+
+@dataclass(frozen=True)
+class RewardRules:
+    progress: float = 1.0  # per metre of geodesic distance gained (goal tasks)
+    following: float = 0.1  # per step that ends following the target (tracking)
+    success: float = 1.0  # the learner's own success, on its last driven step
+    collision: float = 0.1  # per blocked move
+    gamma: float = 1.0  # discount of the return (the paper: 1)
+
+    def __post_init__(self) -> None:
+        if min(self.progress, self.following, self.success, self.collision) < 0:
+            raise ValueError("progress, following, success and collision must be >= 0")
+        if not 0 <= self.gamma <= 1:
+            raise ValueError("gamma: must be in [0, 1]")
+
+    def rewards(self, trace: EpisodeTrace, success: bool) -> dict[int, float]:
+        """Reward of each trace step (by position) the learner drove with a sampled trajectory."""
+        driven = [i for i, s in enumerate(trace.steps)
+                  if s.actor == "policy" and isinstance(s.action, SampledAction) and not s.action.stop]
+        out: dict[int, float] = {}
+        for i in driven:
+            nxt = trace.steps[i + 1].facts if i + 1 < len(trace.steps) else None
+            if trace.spec.task == "track":
+                gain = self.following * float(nxt is not None and _following(nxt, trace.spec.goal.instance_ids))
+            else:
+                gain = 0.0 if nxt is None else self.progress * (trace.steps[i].facts.goal_distance - nxt.goal_distance)
+            out[i] = gain - self.collision * float(trace.steps[i].collided)
+        if driven and success and trace.takeover_step is None:
+            out[driven[-1]] += self.success
+        return out
+
+    def returns(self, rewards: dict[int, float]) -> dict[int, float]:
+        """Discounted returns over the learner's driven steps (in order), from each one to the last."""
+        out, ret = {}, 0.0
+        for i in sorted(rewards, reverse=True):
+            ret = rewards[i] + self.gamma * ret
+            out[i] = ret
+        return out
+
+
+def _following(facts: StepFacts, target_ids: Sequence[str]) -> bool:
+    """A following step as EVT-Bench counts it: the target within FOLLOW_DISTANCE and in view."""
+    share = max((v.pixel_fraction for v in facts.visible if v.instance_id in target_ids), default=0.0)
+    return facts.goal_distance <= FOLLOW_DISTANCE and MIN_VIEW_FRACTION < share < MAX_VIEW_FRACTION
 
 
 @dataclass
@@ -98,16 +164,28 @@ class Supervisor:
         return action, label, "policy"
 
 
-def trace_episode(trace: EpisodeTrace, split: str = "train", camera: str = "habitat", step_dt: float = 0.5) -> Episode:
+def trace_episode(trace: EpisodeTrace, split: str = "train", camera: str = "habitat", step_dt: float = 0.5,
+                  rewards: RewardRules | None = None, success: bool = False) -> Episode:
     """A collected episode as the build consumes it: each step's trajectory and stop are the expert's label at
-    that state, and the episode ends at the first step where the expert says stop (later steps only overshoot)."""
+    that state, and the episode ends at the first step where the expert says stop (later steps only overshoot).
+    Steps the learner drove with a sampled trajectory carry its RL record (rewards by `rewards`, default rules;
+    `success`: whether the episode succeeded)."""
+    rules = rewards or RewardRules()
+    reward = rules.rewards(trace, success)
+    ret = rules.returns(reward)
     steps: list[Step] = []
-    for s in trace.steps:
+    for i, s in enumerate(trace.steps):
         label = s.expert if s.expert is not None else s.action
         stop = bool(label is not None and label.stop)
         trajectory = np.zeros((trace.horizon, 3), np.float32) if label is None or stop else \
             np.asarray(label.trajectory, np.float32)
-        steps.append(Step(s.index, round(s.timestamp, 4), s.pose, s.rgb, trajectory, stop, s.facts, actor=s.actor))
+        learner = None
+        if i in reward:
+            a = s.action
+            learner = LearnerStep(np.asarray(a.trajectory, np.float32), float(a.log_prob), round(reward[i], 6),
+                                  round(ret[i], 6), a.memory, a.target_text)
+        steps.append(Step(s.index, round(s.timestamp, 4), s.pose, s.rgb, trajectory, stop, s.facts, actor=s.actor,
+                          learner=learner))
         if stop:
             break
     spec = trace.spec

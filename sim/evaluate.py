@@ -198,6 +198,7 @@ class TraceStep:
     facts: StepFacts  # privileged facts, as an expert rollout records them (visibility at the recipe's threshold)
     actor: str = "policy"  # who drove: the policy, or the expert (collection with a Supervisor)
     expert: Action | None = None  # collection: the expert's label at this state (the DAgger relabel)
+    collided: bool = False  # the driven move was blocked by an obstacle (a collision)
 
 
 @dataclass
@@ -318,6 +319,8 @@ class Evaluator:
             state["pose"], moved, blocked = self._drive(scene, executor, state["pose"], action)
             length += moved
             collisions += blocked
+            if recorder is not None:
+                recorder.trace.steps[-1].collided = bool(blocked)
         pose = state["pose"]
         d_end = scene.grid.distance(metric, pose.x, pose.y)
         m: GoalMetrics = goal_metrics(called_stop, d0, d_end, length, SUCCESS_DISTANCE[spec.task])
@@ -365,6 +368,8 @@ class Evaluator:
             state["pose"], moved, blocked = self._drive(scene, executor, pose, action)
             length += moved
             collisions += blocked
+            if recorder is not None:
+                recorder.trace.steps[-1].collided = bool(blocked)
         result = meter.finish(target_finished=not meter.ended and reference <= cap,
                               step_cap_hit=not meter.ended and reference > cap, reference_length=reference)
         return EpisodeResult(spec.episode_id, spec.task, spec.task_split, scene.scene_id, spec.instruction,

@@ -71,6 +71,20 @@ class StepFacts:
     exits_open: tuple[str, ...] = ()
 
 
+@dataclass(frozen=True)
+class LearnerStep:
+    """A step the learner drove in closed loop with a sampled trajectory (collection for post-training's RL term):
+    what it drove, that trajectory's log-probability under its Gaussian head, the step's reward and discounted
+    return, and the memory and target text it acted on, so the trainer can recompute the log-probability."""
+
+    trajectory: np.ndarray  # (n, 3) float32, the sampled waypoints it drove (robot frame)
+    log_prob: float  # behaviour log-probability of `trajectory`
+    reward: float
+    ret: float  # discounted return over the learner's steps, from this one on
+    memory: str
+    target_text: str
+
+
 @dataclass
 class Step:
     index: int
@@ -82,6 +96,7 @@ class Step:
     facts: StepFacts
     depth: np.ndarray | None = None  # (H, W) float32 metres, when asked for
     actor: str = "expert"  # who drove this step: the expert, or (collected in closed loop) the "policy"
+    learner: LearnerStep | None = None  # collected with a sampling learner: what it did here (its RL record)
 
 
 @dataclass(frozen=True)

@@ -49,6 +49,17 @@ class ModelConfig:
 
 
 @dataclass
+class RLConfig:
+    """Post-training's RL term: loss = (1 - lam) * SFT + lam * PPO-clip on the Gaussian trajectory head, over the
+    rows of `train(..., rl_data=...)` that carry an RL record (rl_* columns). lam = 0: SFT only."""
+
+    lam: float = 0.0  # the paper's lambda: 0.01
+    clip: float = 0.2  # PPO's epsilon
+    max_std: float = 0.05  # metres (radians for theta): the trajectory Gaussian's std is capped here
+    batch_size: int = 0  # RL rows per micro-batch beside the SFT ones (0: batch_size)
+
+
+@dataclass
 class TrainConfig:
     preset: str = "tiny"
     model: ModelConfig = field(default_factory=ModelConfig)
@@ -73,11 +84,13 @@ class TrainConfig:
     torch_threads: int = 0  # intra-op threads (0: torch's default); 1 is faster on an oversubscribed CPU
     train_episodes: int = 0  # a seeded subset of each build's train episodes (0: all); a mix's rows are all used
     seed: int = 0
+    rl: RLConfig = field(default_factory=RLConfig)
 
     def digest(self, ignore: tuple[str, ...] = ("max_steps", "time_budget_min", "save_every", "log_every",
                                                 "num_workers", "torch_threads")) -> str:
-        """Hash of what decides the weights: a resumed run must match it (step limits may change)."""
-        data = {k: v for k, v in asdict(self).items() if k not in ignore}
+        """Hash of what decides the weights: a resumed run must match it (step limits may change). Without the RL
+        term the RL settings are left out, so SFT configs hash as they did before the term existed."""
+        data = {k: v for k, v in asdict(self).items() if k not in ignore and (k != "rl" or self.rl.lam)}
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -167,6 +180,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         (cfg.history.max_frames >= 0 and cfg.history.grid >= 1, "history.max_frames >= 0 and history.grid >= 1"),
         (cfg.history.f_max > 0 and cfg.history.stability > 0 and cfg.history.pool_decay > 0,
          "history.f_max, history.stability and history.pool_decay must be > 0"),
+        (0.0 <= cfg.rl.lam <= 1.0, "rl.lam must be within 0..1"),
+        (0.0 < cfg.rl.clip < 1.0 and cfg.rl.max_std > 0, "rl.clip must be within (0, 1) and rl.max_std > 0"),
+        (cfg.rl.batch_size >= 0, "rl.batch_size must be >= 0"),
     ]
     for ok, message in checks:
         if not ok:

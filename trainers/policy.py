@@ -69,7 +69,8 @@ class CheckpointPolicy:
         keep = [*dynamic_fps(stamps, len(stamps) - 1, self.cfg.history), len(stamps) - 1]
         ages = [stamps[-1] - stamps[k] for k in keep]
         visual = torch.stack(([self.goal] if self.goal is not None else []) + [self.features[k] for k in keep])
-        batch = {"prompt_ids": [self.prompts.prompt(instruction, format_memory(self.memory))], "visual": visual,
+        memory = format_memory(self.memory)
+        batch = {"prompt_ids": [self.prompts.prompt(instruction, memory)], "visual": visual,
                  "counts": [len(visual)], "ages": [ages], "has_goal": [self.goal is not None], "target_ids": [[]]}
         seq = self.model.sequences(batch, with_targets=False)
         cache = DynamicCache()
@@ -77,6 +78,7 @@ class CheckpointPolicy:
         hidden = self._step(seq.embeds, cache)
         logits = head(hidden)[0]
         think = bool(self.cfg.use_think) and logits[self.ids[THINK_ON]] > logits[self.ids[THINK_OFF]]
+        target = THINK_OFF
         if think:
             generated = [self.ids[THINK_ON]]
             hidden = self._step(self._token(generated[-1]), cache)
@@ -84,7 +86,7 @@ class CheckpointPolicy:
             while generated[-1] != end and len(generated) < self.cfg.model.max_think_tokens:
                 generated.append(int(head(hidden)[0].argmax()))
                 hidden = self._step(self._token(generated[-1]), cache)
-            text = self.tokenizer.decode(generated, skip_special_tokens=False)
+            text = target = self.tokenizer.decode(generated, skip_special_tokens=False)
             summary = _SUMMARY.search(text)
             if summary and summary.group(1).strip():
                 step = observations[-1].step
@@ -92,10 +94,14 @@ class CheckpointPolicy:
         else:
             hidden = self._step(self._token(self.ids[THINK_OFF]), cache)
         hidden = self._step(self._token(self.ids[ACTION]), cache)
-        mean, _, stop_logit = self.model.head(hidden.float())
+        mean, log_std, stop_logit = self.model.head(hidden.float())
         self.timings["think" if think else "no_think"].append(time.perf_counter() - started)
         stop = bool(torch.sigmoid(stop_logit[0]) > self.stop_threshold)
-        return Action(mean[0].cpu().numpy().astype(np.float32), stop=stop)
+        return self.action(mean[0], log_std[0], stop, memory, target)
+
+    def action(self, mean: torch.Tensor, log_std: torch.Tensor, stop: bool, memory: str, target: str) -> Action:
+        """The trajectory head's mean (deterministic, as evaluation drives); a sampling learner overrides this."""
+        return Action(mean.cpu().numpy().astype(np.float32), stop=stop)
 
     def summary(self) -> dict[str, Any]:
         """Per-step inference time with and without thinking, and the think rate, over every step so far."""

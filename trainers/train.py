@@ -217,11 +217,25 @@ def make_loader(cfg: TrainConfig, dataset: NavDataset, rank: int = 0, world: int
                       prefetch_factor=4 if cfg.num_workers else None)
 
 
-def train(cfg: TrainConfig, data: Sequence[str | Path], run: str | Path, progress: bool = True) -> dict[str, Any]:
-    """Train (or resume) the run in `run` on the train split of `data`; returns the final step's figures."""
+def _reduced(sums: dict[str, float], world: int) -> dict[str, float]:
+    """Logged figures averaged over the ranks (each key over the ranks that saw it); a collective call."""
+    if world == 1:
+        return sums
+    gathered: list[dict[str, float]] = [{} for _ in range(world)]
+    torch.distributed.all_gather_object(gathered, sums)
+    return {k: float(np.mean([g[k] for g in gathered if k in g])) for k in sorted({k for g in gathered for k in g})}
+
+
+def train(cfg: TrainConfig, data: Sequence[str | Path], run: str | Path, progress: bool = True,
+          rl_data: Sequence[str | Path] = ()) -> dict[str, Any]:
+    """Train (or resume) the run in `run` on the train split of `data`; returns the final step's figures. With
+    `cfg.rl.lam` > 0, each micro-batch also holds RL rows of `rl_data` (a subset of `data`; trainers.rl), and the
+    loss is (1 - lam) * SFT + lam * PPO-clip."""
     run = Path(run)
     rank, world, device = _distributed()
     main = rank == 0
+    if bool(cfg.rl.lam) != bool(rl_data):
+        raise ValueError("rl.lam > 0 needs rl_data (collected shards with an RL record), and rl_data needs rl.lam > 0")
     prepared = prepare(cfg, data, run, rank, world, progress)
     model, tokenizer, provenance = prepared.model, prepared.tokenizer, prepared.provenance
     params = [p for p in model.parameters() if p.requires_grad]
@@ -247,6 +261,12 @@ def train(cfg: TrainConfig, data: Sequence[str | Path], run: str | Path, progres
         metrics_path.write_text("".join(line + "\n" for line in kept))
     autocast = torch.autocast("cuda", dtype=torch.bfloat16, enabled=device.type == "cuda")
     batches = iter(loader)
+    rl_batches = None
+    if rl_data:
+        from trainers import rl
+
+        rl_set = rl.RLDataset(prepared.dataset, rl.source_indices(data, rl_data), cache_dir=run / "hf_cache")
+        rl_batches = iter(rl.make_rl_loader(cfg, rl_set, rank, world, step=state["step"]))
     figures: dict[str, Any] = {"step": state["step"]}
     sums: dict[str, float] = {}
     window = (time.perf_counter(), 0)
@@ -259,7 +279,10 @@ def train(cfg: TrainConfig, data: Sequence[str | Path], run: str | Path, progres
         for _ in range(cfg.grad_accum):
             batch = next(batches)
             with autocast:
-                terms = loss_terms(wrapped(batch), batch, cfg)
+                if rl_batches is None:
+                    terms = loss_terms(wrapped(batch), batch, cfg)
+                else:
+                    terms = rl.post_training_terms(wrapped, batch, next(rl_batches), cfg)
             (terms["loss"] / cfg.grad_accum).backward()
             for k, v in terms.items():
                 sums[k] = sums.get(k, 0.0) + float(v.detach()) / cfg.grad_accum
@@ -270,6 +293,8 @@ def train(cfg: TrainConfig, data: Sequence[str | Path], run: str | Path, progres
         state["step"] += 1
         state["train_seconds"] += time.perf_counter() - started
         bar.update(1)
+        if state["step"] % cfg.log_every == 0:
+            sums = _reduced(sums, world)  # every rank takes part; rank 0 logs the average
         if state["step"] % cfg.log_every == 0 and main:
             now = time.perf_counter()
             rate = (state["step"] - window[1]) * per_step * world / (now - window[0]) if window[1] else None
