@@ -43,12 +43,16 @@ from sim.records import VisibleInstance
 
 _ALTERNATIVES = re.compile(r"\[([^\[\]]*)\]")  # "[a|b|]" in a clause: one of a, b or nothing, seeded
 # openers that may lead a sentence, so that no clause always starts the same way
+_OUTFIT = re.compile(r"an? (?P<top>\w+) top and (?P<legs>\w+) trousers")  # how the simulator writes an outfit
 _LEADS = ("Right now", "At the moment", "From where I am", "In this frame", "As I look around", "For now",
           "At this point", "From this spot", "Just now", "In the current view", "As things stand", "Taking stock",
-          "Checking again", "On balance", "Seen from here", "At a glance", "So far", "To be sure", "Meanwhile",
-          "This time", "Now", "Looking again", "From my position", "On this step", "Having looked", "As it happens",
+          "Checking again", "On balance", "Seen from here", "At a glance", "To be sure", "Meanwhile",
+          "Now", "Looking again", "From my position", "On this step", "Having looked", "As it happens",
           "Put simply", "In short", "Before moving", "With a quick look", "In my view", "For the record",
-          "On reflection", "By the look of it", "Scanning the scene")
+          "On reflection", "By the look of it", "Scanning the scene", "Glancing round", "All told", "As I see it",
+          "Judging from here", "From the camera", "With this frame", "Going by the view",
+          "Here and now", "Standing here", "To my eye", "On this view", "From what I see", "As far as I can tell",
+          "On a closer look", "For my part", "In any case")
 # phrase-level variants applied across a text, each occurrence drawn on its own: contractions and synonyms
 _VARIANTS = (
     (re.compile(r"\bI am(?= [a-z])"), ("I am", "I'm")),
@@ -60,8 +64,14 @@ _VARIANTS = (
     (re.compile(r", to (?=[a-z])"), (", to ", ", so as to ", ", in order to ")),
     (re.compile(r"\bthe way\b"), ("the way", "the route", "the path")),
     (re.compile(r"\babout\b"), ("about", "around", "roughly")),
+    (re.compile(r"\bso I\b"), ("so I", "so I", "therefore I", "which means I")),
+    (re.compile(r"\bI see\b"), ("I see", "I can see", "I make out")),
+    (re.compile(r"\bthe view\b"), ("the view", "the image", "the frame")),
 )
-_TRACK_VARIANTS = ((re.compile(r"\bthe target\b"), ("the target", "my target", "the person I follow")),)
+_TRACK_VARIANTS = ((re.compile(r"\bthe target\b"), ("the target", "my target", "the person I follow",
+                                                      "the person I am tracking")),
+                   (re.compile(r"\bthe person I follow\b"), ("the person I follow", "the person I am following",
+                                                             "the one I am after", "the person I track")))
 LIKELY_PRIOR = 0.5  # a room type "usually" holds a category when its furniture list gives it at least this chance
 # the words a category goes by (each one the grounding vocabulary maps back to the category)
 _NOUNS = {"sofa": ("sofa", "couch"), "tv_monitor": ("TV", "television", "tv monitor", "monitor"),
@@ -69,6 +79,11 @@ _NOUNS = {"sofa": ("sofa", "couch"), "tv_monitor": ("TV", "television", "tv moni
           "plant": ("plant", "potted plant", "houseplant"), "trash_bin": ("trash bin", "waste bin", "garbage can"),
           "washing_machine": ("washing machine", "washer"), "lamp": ("lamp", "floor lamp"),
           "microwave": ("microwave", "microwave oven"), "sink": ("sink", "washbasin")}
+
+
+# the words a room type goes by when it is the only room of its type (memory always keeps the identity)
+_ROOM_WORDS = {"living_room": ("living room", "lounge", "sitting room"), "office": ("office", "study"),
+               "corridor": ("corridor", "hallway", "hall"), "bathroom": ("bathroom", "washroom")}
 
 
 def room_label(room_id: str) -> str:
@@ -95,6 +110,7 @@ class _Writer:
         self.goal_seen = [v for v in ranked if v.instance_id in goal_ids]
         self.others = [v for v in ranked if v.instance_id not in goal_ids][:max_objects]
         self.here = self.f.room_id
+        self.named: set[str] = set()  # rooms this text has named, which it may then refer to by what they are
         self.known = {*self.f.rooms_visited, *self.f.rooms_ruled_out, self.f.next_room, self.here,
                       *(e.split(">", 1)[1] for e in self.f.exits_open)} - {""}
 
@@ -116,9 +132,9 @@ class _Writer:
             text = pattern.sub(lambda _m, o=options: self.rng.choice(o), text)
         return text
 
-    def lead(self, sentence: str, chance: float = 0.4) -> str:
+    def lead(self, sentence: str, chance: float = 0.5) -> str:
         """Sometimes put an opener in front of a sentence."""
-        if not sentence or not self.maybe(chance):
+        if not sentence or sentence.startswith(_LEADS) or not self.maybe(chance):
             return sentence
         first, _, rest = sentence.partition(" ")
         return f"{self.rng.choice(_LEADS)}, {first if first in ('I', 'I,') else first.lower()} {rest}".rstrip()
@@ -133,7 +149,8 @@ class _Writer:
                              "at the left edge of the [view|frame|image]",
                              "[near|close to] the left edge", "[out|over] on the far left")
         if v.bearing_deg > 20:
-            return self.pick("on my left", "to the left", "left of [centre|the middle]",
+            return self.pick("on my left", "to the left", "left of [centre|the middle]", "on the left-hand side",
+                             "[at|toward] my left", "in the left half of the [view|frame]", "left of me",
                              "[a little|slightly|a bit] to my left",
                              "[over|off] to the left", "on the left side [of the view|]")
         if v.bearing_deg < -45:
@@ -141,7 +158,8 @@ class _Writer:
                              "at the right edge of the [view|frame|image]", "[near|close to] the right edge",
                              "[out|over] on the far right")
         if v.bearing_deg < -20:
-            return self.pick("on my right", "to the right", "right of [centre|the middle]",
+            return self.pick("on my right", "to the right", "right of [centre|the middle]", "on the right-hand side",
+                             "[at|toward] my right", "in the right half of the [view|frame]", "right of me",
                              "[a little|slightly|a bit] to my right", "[over|off] to the right",
                              "on the right side [of the view|]")
         return self.pick("straight ahead", "ahead of me", "[right|just] in front of me", "dead ahead",
@@ -159,16 +177,45 @@ class _Writer:
 
     def thing(self, v: VisibleInstance) -> str:
         if v.category == "person":
-            return f"a person in {v.outfit or v.color}" if v.outfit or v.color else "a person"
+            return self.pick("a person in {o}", "someone in {o}", "a person wearing {o}", "a figure in {o}").format(
+                o=self.outfit(v.outfit)) if v.outfit else (f"a person in {v.color}" if v.color else "a person")
+        if v.color and self.maybe(0.2):
+            return f"{_article(self.noun(v.category))} in {v.color}"
         return _article(f"{v.color} {self.noun(v.category)}" if v.color else self.noun(v.category))
 
-    def room(self, room_id: str) -> str:
-        """A room by identity, or by its type alone when no other known room has that type."""
+    def outfit(self, outfit: str) -> str:
+        """"a red top and blue trousers" in one of its wordings (either garment first), the colours kept."""
+        worn = _OUTFIT.fullmatch(outfit)
+        if worn is None:
+            return outfit
+        top = f"{worn['top']} {self.pick('top', 'shirt', 'top', 'jumper')}"
+        legs = f"{worn['legs']} {self.pick('trousers', 'pants', 'trousers')}"
+        return self.pick(f"{_article(top)} and {legs}", f"{legs} and {_article(top)}", f"{_article(top)} with {legs}")
+
+    def room_word(self, room_type: str) -> str:
+        """A room type ("living room") in one of the words it goes by."""
+        return self.rng.choice(_ROOM_WORDS.get(room_type.replace(" ", "_"), (room_type,)))
+
+    def room(self, room_id: str, refer: bool = True) -> str:
+        """A room by identity, by its type (in one of its words) when no other known room has that type, or, with
+        `refer` and once it has been named, by what the facts say of it: the room I stand in, came from or
+        started in."""
         if not room_id:
             return "this passage"
+        named_before = room_id in self.named
+        self.named.add(room_id)
+        if refer and named_before and self.maybe(0.6):
+            if room_id == self.here:
+                return self.pick("this room", "the room I am in", "the room around me", "the room I stand in",
+                                 "my current room", "the present room")
+            came = self.f.exits_taken[-1].split(">", 1) if self.f.exits_taken else ["", ""]
+            if came == [room_id, self.here]:
+                return self.pick("the room I came from", "the room behind me", "the room I [just|] left")
+            if self.f.rooms_visited[:1] == (room_id,):
+                return self.pick("the room I started in", "my starting room", "the first room I [saw|searched]")
         kind = room_id.rpartition("_")[0]
-        if sum(k.rpartition("_")[0] == kind for k in self.known) == 1 and self.maybe():
-            return f"the {kind.replace('_', ' ')}"
+        if sum(k.rpartition("_")[0] == kind for k in self.known) == 1 and self.maybe(0.85):
+            return f"the {self.room_word(kind)}"
         return room_label(room_id)
 
     # --- 1. perception ------------------------------------------------------------------------------------------
@@ -186,8 +233,13 @@ class _Writer:
         stand = self.pick("I am [standing|stood|positioned] in {room}.", "My position is [in|inside] {room}.",
                           "[According to|Going by|By] the floor plan, I am in {room}.", "I am [inside|within] {room}.",
                           "Where I stand is {room}.", "{Room} is [where I am|the room I am in|my current room].",
-                          "I [find myself|am now|am currently] in {room}.")
-        out.append(self.lead(stand.format(room=self.room(self.here), Room=self.room(self.here))))
+                          "I [find myself|am now|am currently] in {room}.",
+                          "This is {room}, where I [stand|am] [now|].",
+                          "The room around me is {room}.", "My location: {room}.", "Currently I am in {room}.",
+                          "The floor plan puts me in {room}.", "I am somewhere [in|inside] {room} [right now|].",
+                          "{Room} [surrounds|is all around] me.")
+        here = self.room(self.here, refer=False)
+        out.append(self.lead(stand.format(room=here, Room=here)))
         if inside:
             listing = _join([f"{self.thing(v)} {self.side(v)}" + (f", {self.dist(v.distance)}," if self.maybe(0.4)
                                                                     else "") for v in inside]).rstrip(",")
@@ -288,6 +340,8 @@ class _Writer:
     def _imagenav(self) -> list[str]:
         same = [v for v in self.others if v.category == self.r.goal_category]
         out = [self.pick("The goal photo shows {a}.", "In the goal photo there is {a}.",
+                         "The photo I was given shows {a}.", "My goal picture is of {a}.",
+                         "The target image [has|contains] {a} [in it|].",
                          "What the photo shows is {a}.").format(a=_article(self.cat))]
         if same:
             out.append(self.pick("{x} {side} is the same kind of object, but not the view in the photo.",
@@ -325,12 +379,29 @@ class _Writer:
         target = self.goal_seen[0].outfit if self.goal_seen and self.goal_seen[0].outfit else ""
         p = people[0]
         if target and p.outfit and p.outfit != target:
-            return [self.pick("The person {side} wears {o}, while my target wears {t}, so that is not them.",
-                              "I tell them apart by their clothes: {t} on my target, {o} on the one {side}.").format(
-                side=self.side(p), o=p.outfit, t=target)]
+            return [self._apart(target, p)]
         return [self.pick("There is another person {side}, {d}; I keep my eyes on the one I follow.",
                           "Someone else is {side}, {d}, and I must not mix them up with my target.").format(
             side=self.side(p), d=self.dist(p.distance))]
+
+    def _apart(self, target: str, other: VisibleInstance) -> str:
+        """What tells the target apart from a look-alike in view: the garment whose colour differs."""
+        mine, theirs = _OUTFIT.fullmatch(target), _OUTFIT.fullmatch(other.outfit)
+        if mine and theirs and (mine["top"] == theirs["top"]) != (mine["legs"] == theirs["legs"]):
+            differs, same = ("top", "legs") if mine["top"] != theirs["top"] else ("legs", "top")
+            word = {"top": self.pick("top", "shirt"), "legs": self.pick("trousers", "pants")}
+            return self.pick(
+                "The person {side} also wears {s} {sw}, but {their} {dw} {be} {o}, not {t}, so that is not my target.",
+                "Only the {dw} tell{z} them apart: {t} on my target, {o} on the one {side}.",
+                "{S} {sw} on both of them; the {dw} {be} what differ{z}, {o} on the person {side} and {t} on mine."
+            ).format(side=self.side(other), s=mine[same], S=mine[same].capitalize(), sw=word[same], dw=word[differs],
+                     o=theirs[differs], t=mine[differs], their=self.pick("their", "that person's"),
+                     be="is" if word[differs] in ("top", "shirt") else "are",
+                     z="s" if word[differs] in ("top", "shirt") else "")
+        return self.pick("The person {side} wears {o}, while my target wears {t}, so that is not them.",
+                         "I tell them apart by their clothes: {t} on my target, {o} on the one {side}.",
+                         "Neither garment matches: {o} on the person {side}, {t} on the one I follow.").format(
+            side=self.side(other), o=self.outfit(other.outfit), t=self.outfit(target))
 
     # --- 2. task decomposition ----------------------------------------------------------------------------------
     def decomposition(self) -> list[str]:
@@ -347,10 +418,23 @@ class _Writer:
             line = self.pick("[My job|The task|What I must do] [has|comes in] two parts: {a}, and {b}.",
                              "[Two|A pair of] subgoals: {a} and {b}.", "[The|My] plan: {a}, then {b}.",
                              "[To follow well|Following here] [means|I need] to {a} and {b}.",
-                             "[First|Above all], {a}; [second|besides|also], {b}.").format(a=first, b=second)
+                             "[First|Above all], {a}; [second|besides|also], {b}.",
+                             "I have two things to do: {a}, and {b}.", "Following means two jobs: {a} and {b}.",
+                             "[What matters|The point] [now|here] is to {a} and {b}.").format(a=first, b=second)
+            if self.goal_seen and self.maybe(0.7):  # a third subgoal from how far away the target is now
+                d = self.goal_seen[0].distance
+                line += self.pick(" At {d:.1f} m, I [need to|should] close the gap to about two.",
+                                  " They are {d:.1f} m [off|ahead], more than I want, so I catch up.") if d > 2.6 \
+                    else self.pick(" At {d:.1f} m I am close enough and must not [crowd|push] them.",
+                                   " {d:.1f} m is [a good|the right] gap; I keep it.") if d > 1.4 \
+                    else self.pick(" Only {d:.1f} m separates us, so I give them room.",
+                                   " At {d:.1f} m I am [too close|almost on top of them] and hold back.")
+                line = line.format(d=d)
             if self.f.distractor_distance < 3.0 and self.maybe(0.7):
                 line += self.pick(" Look-alikes are [near|close|about], so I check the clothes before I move.",
-                                  " With look-alikes around, the trousers are what I go by.")
+                                  " With [a look-alike|someone similar] {d:.1f} m [away|off], the clothes are what I "
+                                  "go by.", " Another person is within {d:.1f} m, so I [check|match] the colours "
+                                  "[first|before each move].").format(d=self.f.distractor_distance)
             return [line]
         if self.goal_seen:
             return [self.pick("All that is left is to close the distance [and end beside it|to it|].",
@@ -374,25 +458,33 @@ class _Writer:
                           "in {a}.", "[In most homes|Usually|Typically|More often than not], the {c} is in {a}.",
                           "The [likeliest|most likely|best] place [for|to find] a {c} is {a}.",
                           "[Experience|Common sense|The usual layout] says a {c} [belongs|goes|lives] in {a}.",
-                          "[I would|I'd] [expect|bet on|look for] a {c} in {a}.").format(
-            c=self.cat, C=_article(self.cat), a=" or ".join(_article(t) for t in named))
+                          "[I would|I'd] [expect|bet on|look for] a {c} in {a}.",
+                          "If this home has a {c}, it is [probably|most likely] in {a}.",
+                          "My best guess for a {c} is {a}.", "[Odds are|Chances are] a {c} is in {a}.",
+                          "When I look for a {c}, I [start with|try] {a} [first|].",
+                          "A {c} [mostly|mainly] [turns up|shows up] in {a}.").format(
+            c=self.cat, C=_article(self.cat), a=" or ".join(_article(self.room_word(t)) for t in named))
         if here_type in rooms:
             follow = self.pick(" This is {a}, so it is worth [looking|searching|checking] [around|] here first.",
                                " I am in {a}, so this room is a [good|sensible|promising] place to [search|look].",
                                " {A} is [one of those|among them], and that is where I am.",
                                " [Luckily|Conveniently|As it happens], I am [in|standing in] {a} [now|already|].",
-                               " [So|Then] [this room|the room around me] deserves a [close|careful|proper] look."
-                               ).format(
-                a=_article(here_type), A=_article(here_type))
+                               " [So|Then] [this room|the room around me] deserves a [close|careful|proper] look.",
+                               " {A} is exactly such a room, so I look [carefully|closely] here.",
+                               " Since this is {a}, a [thorough|careful] look here comes first.").format(
+                a=_article(self.room_word(here_type)), A=_article(self.room_word(here_type)))
         else:
             follow = self.pick(" This is {a}, so I should [move on|leave|look elsewhere].",
+                               " Nothing in {a} suggests a {c}, so I [head out|keep going].",
+                               " {A} is [the wrong kind of room|not the right room type] for that.",
+                               " I do not expect one in {a}, so I [will|] keep [moving|looking].",
                                " {A} is an unlikely place for it, so I [plan|mean|intend] to leave.",
                                " [Here|This room] is {a}, [not a good bet|a poor bet|unlikely], so I [move|go] on.",
                                " [Being|Standing] in {a}, I [gain|win] little by [staying|lingering] [here|].",
                                " {A} [rarely|seldom] [has|holds] one, so [this room|it] is not [worth|where I spend] "
                                "[my time|much time|long].", " [That rules out|This makes a poor bet of] {a} like this "
                                "one.").format(
-                a=_article(here_type), A=_article(here_type))
+                a=_article(self.room_word(here_type)), A=_article(self.room_word(here_type)), c=self.cat)
         out = [prior + follow]
         target_room = self.f.next_room if self.f.next_room and self.f.next_room != self.here else ""
         if target_room and self.maybe(0.8):
@@ -426,20 +518,30 @@ class _Writer:
         elif earlier and not ruled:
             out.append(self.lead(self.pick(
                 "So far I have been in {x} besides this room.", "Before this I [passed|went|came] through {x}.",
-                "I came here by way of {x}.", "[Earlier|Before] I was in {x}.").format(
+                "I came here by way of {x}.", "[Earlier|Before] I was in {x}.",
+                "My route so far: {x}, then this room.", "I reached this room after {x}.",
+                "Visited before this one: {x}.", "[Rooms|What lies] behind me: {x}.",
+                "I have already [passed through|crossed|seen] {x}.").format(
                 x=_join([self.room(r) for r in earlier]))))
         elif not earlier:
             out.append(self.pick("This is the first room I have been in.",
                                  "I have not been [anywhere else|in any other room|elsewhere] [yet|so far|].",
                                  "[No other room|Nowhere else] [has been searched|has been visited] [yet|so far].",
                                  "Nothing is ruled out yet; this is where I started.",
-                                 "[I started here|This is where I started], so no room is ruled out yet."))
+                                 "[I started here|This is where I started], so no room is ruled out yet.",
+                                 "I [began|started] [here|in this room], so nothing [is|has been] ruled out [yet|].",
+                                 "No room is behind me [yet|so far]; this is where I started.",
+                                 "[The search|My search] [begins|starts] here; I have not been [anywhere|elsewhere] "
+                                 "before."))
         unvisited = list(dict.fromkeys(e.split(">", 1)[1] for e in f.exits_open))
         if unvisited and (not self.tracking or self.maybe(0.3)):
             out.append(self.lead(self.pick(
                 "Still unexplored: {x}.", "I have not been in {x} yet.",
                 "[Doorways|Open doors|Exits|Openings] [lead|go] [on|through] to {x}, where I have not [been|looked].",
-                "{X} {be} still [unexplored|unvisited|left to see].").format(
+                "{X} {be} still [unexplored|unvisited|left to see].", "Left to explore: {x}.",
+                "I have yet to [look in|see|visit|search] {x}.",
+                "{X} {be} [still|] [waiting to be searched|unsearched].",
+                "[Unexplored|Unvisited] [doorways|exits] lead to {x}.", "What I have not seen yet: {x}.").format(
                 be="is" if len(unvisited[:3]) == 1 else "are", X=_join(
                     [self.room(r) for r in unvisited[:3]]),
                 x=_join([self.room(r) for r in unvisited[:3]]))))
@@ -447,7 +549,7 @@ class _Writer:
             came = f.exits_taken[-1].split(">", 1)[0]
             out.append(self.pick("I came in from {room}.", "Behind me is {room}, where I came from.",
                                  "I [entered|got here] from {room}.").format(
-                room=self.room(came)))
+                room=self.room(came, refer=False)))
         return out
 
     # --- 4. the next action -------------------------------------------------------------------------------------
@@ -457,7 +559,7 @@ class _Writer:
         if landmark is not None:  # a landmark in view ties the move to this scene
             reason += self.pick(", [past|going by|keeping clear of|with|steering around|leaving] the {o} {side}",
                                 "; the {o} [stays|is|remains|sits] {side}",
-                                " ([the|that|with the] {o} [is|sits|stands] {side})",
+                                " ([the|that] {o} [is|sits|stands] {side})",
                                 ", [using|with|taking] the {o} {side} as a [landmark|reference|marker]").format(
                 o=f"{landmark.color} {self.noun(landmark.category)}".strip(), side=self.side(landmark))
         said = self._reason_sentence(reason) if self.maybe() else ""
@@ -548,8 +650,11 @@ class _Writer:
         if self.goal_seen:
             return self.pick("Goal: visible.", "Goal: visible, [so the search part is done|and I know where it is]."
                              if not self.tracking else "Goal: visible, the target is [in sight|in view].")
-        return self.pick("Goal: not visible.", "Goal: not visible.", "Goal: not visible [from here|yet|so far].",
-                         "Goal: not visible, [none of what I see is|I have not found] the {c} [yet|].").format(
+        return self.pick("Goal: not visible.", "Goal: not visible [from here|yet|so far].",
+                         "Goal: not visible, [none of what I see is|I have not found] the {c} [yet|].",
+                         "Goal: not visible; [there is|I see] no {c} in [this frame|sight|the view].",
+                         "Goal: not visible, the {c} is [still|] [elsewhere|out of sight|somewhere else].",
+                         "Goal: not visible [at this point|for now], so the search goes on.").format(
             c=self.cat)
 
     # --- the summary, which becomes memory ----------------------------------------------------------------------
@@ -620,10 +725,9 @@ class PrivilegedV2Annotator:
 def write(request: AnnotationRequest, max_objects: int = 3) -> str:
     """The reasoning and summary of one step; the four parts in a seeded order, the decision last."""
     w = _Writer(request, max_objects)
-    perception = w.perception() + w.checks()
-    goal = w.goal_line()
-    perception.insert(w.rng.randint(1, len(perception)), goal)
-    middle = [w.decomposition(), w.visited()]
+    perception = [w.lead(t, 0.2) for t in w.perception() + w.checks()]
+    perception.insert(w.rng.randint(1, len(perception)), w.goal_line())
+    middle = [[w.lead(t, 0.2) for t in part] for part in (w.decomposition(), w.visited())]
     w.rng.shuffle(middle)
     thoughts = [w.vary(t) for t in perception + middle[0] + middle[1] + [w.decision()]]
     return f"<think>{_tidy(' '.join(thoughts))}</think><summary>{_tidy(w.summary())}</summary>"

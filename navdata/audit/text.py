@@ -21,7 +21,9 @@ _TOKEN = re.compile(r"[a-z0-9]+(?:'[a-z]+)?")
 _SENTENCE = re.compile(r"(?<=[.!?])\s+")
 _COLOURS = ("red", "blue", "green", "yellow", "white", "black", "gray", "grey", "orange", "purple", "pink", "brown",
             "beige", "teal", "navy", "cream", "olive")
-_ROOMS = ("living room", "kitchen", "bedroom", "bathroom", "office", "corridor", "hallway", "room")
+# room types in the words they go by ("lounge" for a living room), so that a synonym is a slot, not a new skeleton
+_ROOMS = ("living room", "sitting room", "lounge", "kitchen", "bedroom", "bathroom", "washroom", "office", "study",
+          "corridor", "hallway", "hall", "room")
 _PLACEHOLDERS = (
     (re.compile(r"\b\d+(?:\.\d+)?\b"), "NUM"),
     (re.compile(r"\b(?:" + "|".join(sorted(map(re.escape, OBJECT_VOCABULARY), key=len, reverse=True))
@@ -93,14 +95,19 @@ _DECOMPOSITION = re.compile(r"\b(usually|often|typically|tends? to|likely|likeli
                             r"expect|bet on|belongs|rarely|seldom|deserves|"
                             r"gain little|win little|poor bet|"
                             r"plan|step one|two (parts|things)|all that is left|search is over|once i|any room|"
-                            r"no telling)\b")
+                            r"no telling|probably|best guess|odds are|chances are|start with|when i look for|"
+                            r"mostly|mainly|turns up|shows up|two jobs|two things|what matters|"
+                            r"the point (now|here) is|such a room|wrong kind of room|right room type|do not expect|"
+                            r"suggests)\b")
 _VISITED = re.compile(
     r"\b(already|searched|checked|ruled out|rules? out|visited|unvisited|unexplored|been (in|through|anywhere)|"
     r"been (searched|visited)|not (yet )?(searched|checked|visited|been)|haven't|"
     r"have not (looked|searched|been|checked)|"
     r"still open|left to see|came (in|through|here|from)|(passed|went) through|where i started|i was in|entered|"
-    r"got here from|left behind)\b")
-_ACTION_GROUND = re.compile(r"\b(door(way)?s?|exit|goal|target|person|photo|" + "|".join(_ROOMS) + "|"
+    r"got here from|left behind|route so far|reached this room after|behind me|have yet to|left to explore|"
+    r"unsearched|waiting to be searched|not seen yet|started|began|(begins|starts) here|crossed)\b")
+_ACTION_GROUND = re.compile(r"\b(door(way)?s?|exit|opening|threshold|goal|target|person|one i (follow|am after)|"
+                            r"photo|" + "|".join(_ROOMS) + "|"
                             + "|".join(sorted(map(re.escape, OBJECT_VOCABULARY), key=len, reverse=True))
                             + r")\b")
 _DECISION = re.compile(r"decision\s*:", re.IGNORECASE)
