@@ -3,11 +3,13 @@
 The mixed schema (`MIXED_FEATURES`) is one row per training sample whatever its kind:
 `kind` nav | videoqa; `prompt` (the instruction or the question); `frames` (JPEG images, oldest first: for nav the
 last `nav_history_frames` frames of the episode ending at the current one, for video QA the clip sampled at 1 FPS)
-with `frame_timestamps`; `think`, `cot`, `target_text` (nav: `<think_on><think>..</think><summary>..</summary>` or
-`<think_off>`; video QA: `<think_on><think>..</think>ANSWER` or `<think_off>ANSWER`); nav-only `trajectory`,
-`stop`, `summary`, `memory` (empty for video QA); `source`, `source_format`, `original_id` and a JSON `info` for
-provenance. Every source maps to exactly these columns, so `datasets.interleave_datasets` can stream a mixture
-straight from the per-source datasets (`stream_mixture`) without writing it.
+with `frame_timestamps`; `goal_image` (nav rows of imagenav episodes: the goal photo, from the build's `episodes`
+config, so a trainer reading the mixture alone has it; null otherwise); `think`, `cot`, `target_text` (nav:
+`<think_on><think>..</think><summary>..</summary>` or `<think_off>`; video QA: `<think_on><think>..</think>ANSWER`
+or `<think_off>ANSWER`); nav-only `trajectory`, `stop`, `summary`, `memory` (empty for video QA); `source`,
+`source_format`, `original_id` and a JSON `info` for provenance. Every source maps to exactly these columns, so
+`datasets.interleave_datasets` can stream a mixture straight from the per-source datasets (`stream_mixture`) without
+writing it.
 
 Writing is linear in the data: QA sources are converted once into staging files, the rows to take are drawn per
 source with the seed, every drawn row gets a seeded position in the output, sources are read front to back once
@@ -21,7 +23,7 @@ import hashlib
 import json
 import math
 from collections import Counter, deque
-from collections.abc import Iterable, Iterator, Sequence
+from collections.abc import Iterable, Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -55,10 +57,10 @@ from navdata.plan import largest_remainder
 from navdata.recipe import RecipeError, ShardSpec, canonical_json, load_yaml, parse_config, recipe_to_dict
 from navdata.records import THINK_OFF, THINK_ON
 from navdata.seeding import derive_seed
-from navdata.shards import DATA_DIR, SPLITS, shard_name, write_table
+from navdata.shards import DATA_DIR, EPISODES_DIR, SPLITS, shard_name, write_table
 from navdata.sources.videoqa import QA_ADAPTERS, AnnotationFileError, QADrop, QASample, VideoSpec, media_hash
 
-MIX_FORMAT = "nav-adacot-mix/1"
+MIX_FORMAT = "nav-adacot-mix/2"  # /2: goal_image
 MIX_LEDGER = "ledger/drops.jsonl"
 NAV, VIDEOQA, DATASET = "nav", "videoqa", "dataset"
 SOURCE_KINDS = (NAV, VIDEOQA, DATASET)
@@ -75,6 +77,7 @@ MIXED_FEATURES = Features({
     "prompt": Value("string"),  # instruction or question
     "frames": List(Image()),  # oldest first
     "frame_timestamps": List(Value("float64")),
+    "goal_image": Image(),  # imagenav nav rows: the episode's goal photo; null otherwise
     "think": Value("bool"),
     "cot": Value("string"),
     "summary": Value("string"),
@@ -221,6 +224,7 @@ def qa_row(sample: QASample, source: str) -> dict[str, Any]:
         "prompt": sample.question,
         "frames": [{"bytes": b, "path": None} for b in sample.frames],
         "frame_timestamps": list(sample.timestamps),
+        "goal_image": None,
         "think": sample.think,
         "cot": sample.cot,
         "summary": "",
@@ -239,10 +243,11 @@ _NAV_INFO = ("episode_id", "step", "scene_id", "split", "task_split", "expert_ma
 
 class NavToMixed:
     """Nav step rows (in episode and step order, as `navdata build` writes them) -> mixed rows whose frames are the
-    episode's last `history` frames. Episodes never span shards, so this works per shard and per stream worker."""
+    episode's last `history` frames, and whose `goal_image` is the episode's goal photo in `goals` (episode id ->
+    JPEG). Episodes never span shards, so this works per shard and per stream worker."""
 
-    def __init__(self, source: str, history: int) -> None:
-        self.source, self.history = source, history
+    def __init__(self, source: str, history: int, goals: Mapping[str, bytes] | None = None) -> None:
+        self.source, self.history, self.goals = source, history, goals or {}
         self._episode: str | None = None
         self._frames: deque[tuple[dict[str, Any], float]] = deque(maxlen=history)
 
@@ -251,6 +256,7 @@ class NavToMixed:
             self._episode = step["episode_id"]
             self._frames.clear()
         image = step["image"]
+        goal = self.goals.get(step["episode_id"])
         self._frames.append(({"bytes": image["bytes"], "path": None}, float(step["timestamp"])))
         return {
             "sample_id": mixed_sample_id(self.source, step["sample_id"]),
@@ -262,6 +268,7 @@ class NavToMixed:
             "prompt": step["instruction"],
             "frames": [f for f, _ in self._frames],
             "frame_timestamps": [t for _, t in self._frames],
+            "goal_image": None if goal is None else {"bytes": goal, "path": None},
             "think": step["think"],
             "cot": step["cot"],
             "summary": step["summary"],
@@ -306,10 +313,11 @@ class Prepared:
     rows: int
     record: dict[str, Any]  # the manifest entry
     nav: bool  # rows are nav steps (converted on the fly) rather than mixed rows
+    goals: dict[str, bytes] = field(default_factory=dict)  # nav: imagenav episode id -> goal photo JPEG
 
     def batches(self, history: int, batch_rows: int) -> Iterator[list[dict[str, Any]]]:
         """Rows in the mixed schema, in source order."""
-        convert = NavToMixed(self.spec.name, history) if self.nav else None
+        convert = NavToMixed(self.spec.name, history, self.goals) if self.nav else None
         for path in self.files:
             for batch in pq.ParquetFile(path).iter_batches(batch_size=batch_rows):
                 rows = batch.to_pylist()
@@ -333,7 +341,11 @@ def _prepare_nav(spec: SourceSpec, where: str) -> Prepared:
     rows = sum(pq.ParquetFile(f).metadata.num_rows for f in files)
     record = {"path": str(root), "content_hash": manifest["content_hash"], "recipe_hash": manifest["recipe_hash"],
               "rows_in": rows, "rows_available": rows, "dropped": {}}
-    return Prepared(spec, files, rows, record, nav=True)
+    episodes = sorted((root / EPISODES_DIR).glob(f"{spec.split}-*.parquet"))
+    goals = {} if not episodes else {
+        r["episode_id"]: r["goal_image"]["bytes"]
+        for r in pq.read_table(episodes, columns=["episode_id", "goal_image"]).to_pylist() if r["goal_image"]}
+    return Prepared(spec, files, rows, record, nav=True, goals=goals)
 
 
 def _prepare_dataset(spec: SourceSpec, where: str) -> Prepared:
@@ -569,7 +581,8 @@ def mixed_card(spec: MixSpec, manifest: dict[str, Any]) -> str:
         f"# {spec.name}",
         "",
         "Navigation steps mixed with open-world video QA by `navdata mix` (one schema: `kind` nav | videoqa,",
-        "`prompt`, `frames`, `target_text`, nav-only `trajectory`). `manifest.json` holds the mix spec, every",
+        "`prompt`, `frames`, `target_text`, nav-only `trajectory`, and `goal_image` on imagenav steps).",
+        "`manifest.json` holds the mix spec, every",
         "source's content hash and the ratios achieved; `ledger/drops.jsonl` lists every QA row dropped and why.",
         "",
         "| source | kind | rows | share | content hash |",
@@ -583,13 +596,15 @@ def mixed_card(spec: MixSpec, manifest: dict[str, Any]) -> str:
 # Verifying a written mixture
 
 
-_MIX_DEEP_COLUMNS = ["sample_id", "kind", "think", "cot", "summary", "answer", "target_text", "trajectory", "frames",
-                     "frame_timestamps"]
+_MIX_DEEP_COLUMNS = ["sample_id", "kind", "task", "think", "cot", "summary", "answer", "target_text", "trajectory",
+                     "frames", "frame_timestamps", "goal_image"]
 
 
 def _mixed_row_problem(row: dict[str, Any]) -> str | None:
     if len(row["frames"]) != len(row["frame_timestamps"]) or not row["frames"]:
         return "frames and frame_timestamps differ in length, or there are no frames"
+    if row["goal_image"] is not None and not (row["kind"] == NAV and row["task"] == "imagenav"):
+        return "a goal photo on a row that is not an imagenav step"
     if row["kind"] == NAV:
         return nav_row_problem(row | {"cot_dropped_reason": ""}, None)
     if row["kind"] != VIDEOQA:
@@ -653,6 +668,17 @@ def verify_mix(out: Path, deep: bool = False) -> dict[str, Any]:
 # Streaming: the trainer's view of a mixture that is never written.
 
 
+def _streamed_goals(path: Path, split: str) -> dict[str, bytes]:
+    """A build's imagenav goal photos (episode id -> JPEG), read from its `episodes` config."""
+    import datasets
+
+    if not (path / EPISODES_DIR).is_dir():
+        return {}
+    episodes = datasets.load_dataset(str(path), "episodes", split=split, streaming=True)
+    episodes = episodes.select_columns(["episode_id", "goal_image"]).cast_column("goal_image", Image(decode=False))
+    return {e["episode_id"]: e["goal_image"]["bytes"] for e in episodes if e["goal_image"] is not None}
+
+
 def _load_streaming(path: Path, split: str, history: int):
     import datasets
 
@@ -661,7 +687,7 @@ def _load_streaming(path: Path, split: str, history: int):
     if manifest.get("format") == BUILD_FORMAT:
         # raw JPEG bytes in, so frames are not decoded and re-encoded; the cast afterwards makes them decode again
         stream = stream.cast_column("image", Image(decode=False))
-        convert = NavToMixed(manifest["name"], history)
+        convert = NavToMixed(manifest["name"], history, _streamed_goals(path, split))
         return stream.map(convert.batch, batched=True, remove_columns=list(stream.column_names)).cast(MIXED_FEATURES)
     if manifest.get("format") == MIX_FORMAT:
         return stream

@@ -171,6 +171,21 @@ def test_nav_history_frames_are_the_episode_frames_before_the_step(mixed: Path, 
         assert [f["bytes"] for f in row["frames"]] == expected
 
 
+def test_imagenav_nav_rows_carry_the_build_goal_photo_written_and_streamed(mixed: Path,
+                                                                         sources: dict[str, Path]) -> None:
+    episodes = pq.read_table(sources["nav"] / "episodes", columns=["episode_id", "goal_image"]).to_pylist()
+    goals = {e["episode_id"]: e["goal_image"]["bytes"] for e in episodes if e["goal_image"]}
+    assert goals
+    rows = pq.read_table(mixed / "data", columns=["kind", "task", "info", "goal_image"]).to_pylist()
+    imagenav = [r for r in rows if r["kind"] == "nav" and r["task"] == "imagenav"]
+    assert imagenav and all(r["goal_image"]["bytes"] == goals[json.loads(r["info"])["episode_id"]] for r in imagenav)
+    assert all(r["goal_image"] is None for r in rows if r not in imagenav)
+    streamed = stream_mixture([sources["nav"]], nav_history_frames=NAV_HISTORY).cast_column(
+        "goal_image", datasets.Image(decode=False))
+    nav = [r for r in streamed if r["task"] == "imagenav"]
+    assert nav and all(r["goal_image"]["bytes"] == goals[json.loads(r["info"])["episode_id"]] for r in nav)
+
+
 def test_same_spec_same_hash_and_the_seed_matters(mixed: Path, sources: dict[str, Path], tmp_path: Path) -> None:
     first = json.loads((mixed / "manifest.json").read_text())
     again = mix(parse_mix(spec_data(sources)), tmp_path / "again").manifest
@@ -271,7 +286,7 @@ def test_verify_checks_a_mix_and_deep_catches_a_crafted_row(mixed: Path, tmp_pat
     from navdata.fsutil import sha256_file
     from navdata.manifest import content_hash
 
-    assert verify_mix(mixed, deep=True)["format"] == "nav-adacot-mix/1"
+    assert verify_mix(mixed, deep=True)["format"] == "nav-adacot-mix/2"
     assert main(["verify", str(mixed), "--deep"]) == 0
     copy = tmp_path / "copy"
     shutil.copytree(mixed, copy)
