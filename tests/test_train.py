@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import json
 import os
+import socket
 import subprocess
 import sys
 from pathlib import Path
@@ -23,7 +24,7 @@ from trainers.config import HistoryConfig, load_config
 from trainers.data import NavDataset, Source, collate, decode_jpeg, dynamic_fps, format_memory
 from trainers.model import build_model, loss_terms
 from trainers.tokenizer import ADACOT_TOKENS, train_bpe
-from trainers.train import train
+from trainers.train import _reduced, train
 
 
 def navdata(*args: str) -> subprocess.CompletedProcess:
@@ -298,3 +299,20 @@ def test_torchrun_ddp_with_two_gloo_ranks_trains_and_checkpoints_once(built: Pat
     assert sorted(p.name for p in (run / "checkpoints").iterdir()) == ["000002", "000004", "last"]
     lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines] == [1, 2, 3, 4]  # rank 0 alone writes the log
+
+
+def _reduce_on_rank(rank: int, world: int, port: int, out: str) -> None:
+    os.environ.update(MASTER_ADDR="127.0.0.1", MASTER_PORT=str(port))
+    torch.distributed.init_process_group("gloo", rank=rank, world_size=world)
+    sums = {"loss": float(rank + 1), **({"ce_qa": 4.0} if rank else {})}  # only rank 1's batches held QA rows
+    Path(out, f"{rank}.json").write_text(json.dumps(_reduced(sums, world)))
+    torch.distributed.destroy_process_group()
+
+
+def test_logged_figures_are_averaged_over_the_ranks(tmp_path: Path) -> None:
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    torch.multiprocessing.spawn(_reduce_on_rank, args=(2, port, str(tmp_path)), nprocs=2)
+    for rank in (0, 1):  # every rank gets the average; a key counts over the ranks that saw it
+        assert json.loads((tmp_path / f"{rank}.json").read_text()) == {"ce_qa": 4.0, "loss": 1.5}
