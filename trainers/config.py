@@ -83,6 +83,8 @@ class TrainConfig:
     num_workers: int = 0
     torch_threads: int = 0  # intra-op threads (0: torch's default); 1 is faster on an oversubscribed CPU
     train_episodes: int = 0  # a seeded subset of each build's train episodes (0: all); a mix's rows are all used
+    streaming: bool = False  # read the shards as `datasets` streams (no local copy, no feature cache)
+    shuffle_buffer: int = 1000  # streaming: samples held by the seeded shuffle buffer
     seed: int = 0
     rl: RLConfig = field(default_factory=RLConfig)
 
@@ -90,10 +92,12 @@ class TrainConfig:
                                                 "num_workers", "torch_threads")) -> str:
         """Hash of what decides the weights: a resumed run must match it (step limits may change). Without the RL
         term the RL settings are left out, so SFT configs hash as they did before the term existed."""
-        data = {k: v for k, v in asdict(self).items() if k not in ignore and (k != "rl" or self.rl.lam)}
+        data = {k: v for k, v in asdict(self).items() if k not in ignore and (k != "rl" or self.rl.lam)
+                and (k not in _STREAM_FIELDS or self.streaming)}  # local runs hash as before streaming existed
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
+_STREAM_FIELDS = ("streaming", "shuffle_buffer")
 PRESETS: dict[str, Callable[[], TrainConfig]] = {}
 
 
@@ -178,6 +182,9 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         (cfg.max_steps >= 1 and cfg.save_every >= 1 and cfg.log_every >= 1, "max_steps, save_every, log_every >= 1"),
         (cfg.lr > 0 and cfg.warmup_steps >= 0, "lr must be > 0 and warmup_steps >= 0"),
         (cfg.history.max_frames >= 0 and cfg.history.grid >= 1, "history.max_frames >= 0 and history.grid >= 1"),
+        (not cfg.streaming or not m.cache_features,
+         "streaming needs model.cache_features: false (the feature cache is built from local shards)"),
+        (cfg.shuffle_buffer >= 1, "shuffle_buffer must be >= 1"),
         (cfg.history.f_max > 0 and cfg.history.stability > 0 and cfg.history.pool_decay > 0,
          "history.f_max, history.stability and history.pool_decay must be > 0"),
         (0.0 <= cfg.rl.lam <= 1.0, "rl.lam must be within 0..1"),

@@ -25,7 +25,15 @@ from torch.utils.data import DataLoader
 from tqdm import tqdm
 
 from trainers.config import TrainConfig, from_dict
-from trainers.data import NavDataset, ResumableSampler, Source, build_feature_cache, collate
+from trainers.data import (
+    NavDataset,
+    ResumableSampler,
+    Source,
+    StreamDataset,
+    StreamSource,
+    build_feature_cache,
+    collate,
+)
 from trainers.model import NavVLA, build_model, feature_side, loss_terms, smollm2_dir
 from trainers.tokenizer import load_tokenizer, train_bpe, with_special_tokens
 
@@ -176,7 +184,7 @@ class Prepared:
 
     model: NavVLA
     tokenizer: Any
-    dataset: NavDataset
+    dataset: NavDataset | StreamDataset
     provenance: list[dict]
 
 
@@ -188,8 +196,11 @@ def prepare(cfg: TrainConfig, data: Sequence[str | Path], run: Path, rank: int =
     run.mkdir(parents=True, exist_ok=True)
     if cfg.torch_threads:
         torch.set_num_threads(cfg.torch_threads)
-    sources = [Source(i, d, cache_dir=run / "hf_cache", episodes=cfg.train_episodes, seed=cfg.seed)
-               for i, d in enumerate(data)]
+    if cfg.streaming:
+        sources = [StreamSource(i, d, episodes=cfg.train_episodes, seed=cfg.seed) for i, d in enumerate(data)]
+    else:
+        sources = [Source(i, d, cache_dir=run / "hf_cache", episodes=cfg.train_episodes, seed=cfg.seed)
+                   for i, d in enumerate(data)]
     provenance = [s.provenance for s in sources]
     if main:  # rank 0 makes the tokenizer; the others read it
         _check_run(run, cfg, provenance)
@@ -205,12 +216,16 @@ def prepare(cfg: TrainConfig, data: Sequence[str | Path], run: Path, rank: int =
             build_feature_cache(folder, sources, model.vision, cfg.model.image_size, cfg.num_workers, progress)
         _barrier(world)
         features = build_feature_cache(folder, sources, model.vision, cfg.model.image_size, 0, False)
-    dataset = NavDataset(sources, cfg, tokenizer, feature_side(cfg.model), features)
+    dataset = (StreamDataset(sources, cfg, tokenizer, feature_side(cfg.model)) if cfg.streaming
+               else NavDataset(sources, cfg, tokenizer, feature_side(cfg.model), features))
     return Prepared(model, tokenizer, dataset, provenance)
 
 
-def make_loader(cfg: TrainConfig, dataset: NavDataset, rank: int = 0, world: int = 1, start: int = 0) -> DataLoader:
+def make_loader(cfg: TrainConfig, dataset: NavDataset | StreamDataset, rank: int = 0, world: int = 1,
+                start: int = 0) -> DataLoader:
     """Batches in the resumable sampler's order, decoded in `num_workers` processes."""
+    if isinstance(dataset, StreamDataset):  # its own order: seeded shuffle buffer, resumed by skipping `start`
+        return dataset.loader(rank, world, start)
     sampler = ResumableSampler(len(dataset), cfg.seed, rank, world, start=start)
     return DataLoader(dataset, batch_size=cfg.batch_size, sampler=sampler, num_workers=cfg.num_workers,
                       collate_fn=collate, persistent_workers=cfg.num_workers > 0,

@@ -22,7 +22,9 @@ def run_train(args: argparse.Namespace) -> int:
 
     if args.config is None and args.preset is None:
         return fail(f"navdata train: give a CONFIG.yaml or --preset ({', '.join(PRESETS)})")
-    overrides = {"max_steps": args.max_steps} if args.max_steps else {}
+    overrides: dict[str, Any] = {"max_steps": args.max_steps} if args.max_steps else {}
+    if args.streaming:
+        overrides["streaming"] = True
     cfg = load_config(args.config, args.preset, overrides)  # a bad config: ValueError, one line, exit 2
     for d in args.data:  # before the output is claimed: bad data leaves nothing behind
         read_manifest(d)
@@ -56,6 +58,9 @@ def register(sub: Any) -> None:
     tr.add_argument("--preset", default=None, choices=("tiny", "compact", "smol", "large"),
                     help="preset (overrides the config's preset: key)")
     tr.add_argument("--max-steps", type=int_within(1), default=None, metavar="N", help="optimizer steps in all")
+    tr.add_argument("--streaming", action="store_true",
+                    help="read --data as `datasets` streams (as `streaming: true` in the config; needs "
+                    "model.cache_features: false)")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(handler=run_train)
 
