@@ -10,6 +10,7 @@ from __future__ import annotations
 
 import base64
 import json
+import math
 import re
 import shutil
 import statistics
@@ -395,3 +396,55 @@ def test_teaching_figures_match_values_recomputed_from_the_shards(built: tuple[P
     for n, found in grams.items():
         assert figures["size_matched"][f"distinct_{n}"] == pytest.approx(len(set(found)) / len(found))
     assert figures["reference"]["words"] > 0 and figures["by_construction"]  # privileged: the note is there
+
+
+def test_rows_stream_by_row_group_and_match_the_shards(built: tuple[Path, Path]) -> None:
+    rows = read_build(built[0]).rows
+    want = [r for f in sorted((built[0] / "data").glob("*.parquet"), key=lambda p: (
+        ("train", "val", "test").index(p.name.split("-")[0]), p.name))
+            for r in pq.read_table(f, columns=["sample_id", "cot", "memory"]).to_pylist()]
+    assert len(rows) == len(want) and len(rows._groups) > len(list((built[0] / "data").glob("*.parquet")))
+    assert [(r["sample_id"], r["cot"], r["memory"]) for r in rows] == [tuple(w.values()) for w in want]
+    for i in (len(want) - 1, 0, len(want) // 2, -1):  # random access, across row groups and back
+        assert rows[i]["sample_id"] == want[i]["sample_id"]
+    with pytest.raises(IndexError):
+        rows[len(want)]
+
+
+def _stop_distance(layout: Any, category: str, pose: dict[str, float]) -> float:
+    return min(math.hypot(max(i.footprint.x0 - pose["x"], 0, pose["x"] - i.footprint.x1),
+                          max(i.footprint.y0 - pose["y"], 0, pose["y"] - i.footprint.y1))
+               for i in layout.instances if i.category == category)
+
+
+def test_stop_distances_against_the_rebuilt_apartments(built: tuple[Path, Path], tmp_path: Path) -> None:
+    a = tmp_path / "a"
+    shutil.copytree(built[0], a)
+    manifest = json.loads((a / "manifest.json").read_text())
+    scenes = manifest["recipe"]["scenes"]
+    config = SceneConfig(scenes["min_rooms"], scenes["max_rooms"], scenes["room_min_size"], scenes["room_max_size"])
+    episodes = {r["episode_id"]: r for f in sorted((a / "episodes").glob("*.parquet"))
+                for r in pq.read_table(f, columns=["episode_id", "scene_seed", "goal_category"]).to_pylist()}
+    moved = None
+    for shard in sorted((a / "data").glob("*.parquet")):  # one stop label moved out of the flat: it ends short
+        table = pq.read_table(shard)
+        poses, stops, tasks = (table.column(c).to_pylist() for c in ("pose", "stop", "task"))
+        k = next((i for i, (s, t) in enumerate(zip(stops, tasks, strict=True)) if s and t != "track"), None)
+        if moved is None and k is not None:
+            poses[k] = {**poses[k], "x": poses[k]["x"] + 50.0}
+            moved = k
+            table = table.set_column(table.schema.get_field_index("pose"), "pose",
+                                     pa.array(poses, table.schema.field("pose").type))
+            pq.write_table(table, shard)
+    distances = []
+    for shard in sorted((a / "data").glob("*.parquet")):
+        for r in pq.read_table(shard, columns=["episode_id", "task", "stop", "pose"]).to_pylist():
+            if r["stop"] and r["task"] != "track":
+                e = episodes[r["episode_id"]]
+                distances.append(_stop_distance(generate_layout(int(e["scene_seed"]), config), e["goal_category"],
+                                                r["pose"]))
+    got = audit(read_build(a)).figures["teaching"]["stop_distance"]
+    assert moved is not None and got["stops"] == len(distances) > 1
+    assert got["median_m"] == pytest.approx(statistics.median(distances))
+    assert got["max_m"] == pytest.approx(max(distances)) and max(distances) > 2.0
+    assert got["beyond_view_radius"] == sum(d > 1.0 for d in distances) >= 1

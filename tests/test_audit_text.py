@@ -69,3 +69,29 @@ def test_samples_spread_over_task_and_trigger() -> None:
     picked = _stratified(views, rows, 4, random.Random(0))
     assert len({(rows[v.index]["task"], rows[v.index]["think_triggers"][0]) for v in picked}) == 4
     assert _stratified(views, rows, 4, random.Random(0)) == picked
+
+
+def test_memory_figures_count_revisits_of_searched_rooms() -> None:
+    from navdata.audit.text import memory_figures
+
+    def row(episode: str, step: int, summary: str, memory: str, think: bool = True) -> dict:
+        return {"episode_id": episode, "think": think, "summary": summary if think else "", "memory": memory}
+
+    k = "[step 1] Kitchen 0: a sink; searched, no toilet."
+    o = "[step 4] Office 0: a table; no toilet seen yet."
+    rows = [
+        row("e1", 1, "Kitchen 0: a sink; searched, no toilet.", ""),
+        row("e1", 2, "Kitchen 0: a sink; searched, no toilet.", k),  # still in the kitchen: not a revisit
+        row("e1", 4, "Office 0: a table; no toilet seen yet.", k),
+        row("e1", 6, "Kitchen 0: a sink; searched, no toilet.", f"{k} {o}"),  # back in the searched kitchen
+        row("e1", 7, "", f"{k} {o}", think=False),
+        row("e2", 1, "Bathroom 1: bare walls; ruled out, the chair is not here.", ""),
+        row("e2", 3, "In bedroom 2 I saw a chair; the chair is here, 1.0 m away.",
+            "[step 1] Bathroom 1: bare walls; ruled out, the chair is not here."),
+    ]
+    figures = memory_figures(rows)
+    assert figures["episodes"] == 2 and figures["entries_max"] == 2 and figures["same_room_twice"] == 0
+    assert figures["rooms_noted_searched"] == 2  # kitchen 0 (e1), bathroom 1 (e2)
+    assert figures["searched_rooms_revisited"] == 1 and figures["revisits_avoided"] == 0.5
+    assert figures["rooms_named_mean"] == 1.5 and figures["searched_notes"] == 2
+    assert memory_figures([])["revisits_avoided"] is None

@@ -104,7 +104,8 @@ def bars(series: Sequence[dict[str, float]], xlabel: str, percent: bool = False,
 
 # --- top-down maps ----------------------------------------------------------------------------------------------
 @lru_cache(maxsize=16)
-def _layout(scene_seed: int, scenes: ScenesSpec):  # noqa: ANN202 (sim.layout.Layout, imported lazily)
+def layout_of(scene_seed: int, scenes: ScenesSpec):  # noqa: ANN201 (sim.layout.Layout, imported lazily)
+    """The apartment of a scene seed, rebuilt as the build generated it (cached: maps and stop checks reuse it)."""
     from sim.layout import SceneConfig, generate_layout
 
     return generate_layout(scene_seed, SceneConfig(scenes.min_rooms, scenes.max_rooms, scenes.room_min_size,
@@ -126,7 +127,7 @@ def step_map(scene_seed: int, scenes: ScenesSpec, path: Sequence[dict[str, float
     (badge 1 with its view) and this step's trajectory label in orange; goal-category objects outlined."""
     from sim.topdown import draw_map, world_to_pixel
 
-    layout = _layout(scene_seed, scenes)
+    layout = layout_of(scene_seed, scenes)
     scale = float(np.clip(width_px / max(layout.bounds.width, 1.0), 25.0, 60.0))
     xy = np.array([(p["x"], p["y"], p["yaw"]) for p in path], dtype=np.float64)
     goals = [i.instance_id for i in layout.instances if i.category == goal_category]

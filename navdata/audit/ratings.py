@@ -41,7 +41,7 @@ def pick_for_rating(views: list[AnnotationView], n: int, seed: int) -> list[Anno
 
 
 def rater_line(ds: Dataset, view: AnnotationView, frames: int) -> dict[str, Any]:
-    row = ds.rows[view.index]
+    row, view = ds.rows[view.index], ds.with_text(view)
     episode = ds.episodes[row["episode_id"]]
     return {
         "sample_id": row["sample_id"],
@@ -67,7 +67,7 @@ def rater_line(ds: Dataset, view: AnnotationView, frames: int) -> dict[str, Any]
 
 def export_sample(ds: Dataset, n: int, seed: int, out: Path, frames: int) -> int:
     """Write `n` blind rater lines to `out` (atomically); returns how many were written."""
-    chosen = pick_for_rating(annotations(ds), n, seed)
+    chosen = pick_for_rating(annotations(ds, text=False), n, seed)
     if not chosen:
         raise AuditError(f"{ds.root}: no annotations to rate")
     lines = [json.dumps(rater_line(ds, view, frames), ensure_ascii=False) + "\n" for view in chosen]
@@ -88,7 +88,7 @@ class Rating:
 def read_ratings(path: Path, ds: Dataset) -> tuple[list[Rating], int]:
     """The rated lines of a ratings file for `ds` and the count of lines left unrated; AuditError naming the
     first bad line."""
-    views = {ds.rows[a.index]["sample_id"]: a for a in annotations(ds)}
+    views = {ds.rows[a.index]["sample_id"]: a for a in annotations(ds, text=False)}
     try:
         text = read_text_capped(path, MAX_RATINGS_BYTES)
     except FileNotFoundError:

@@ -260,7 +260,7 @@ def _teaching_section(audits: Sequence[Audit]) -> str:
         top = "".join(f'<li><span class="count">&times;{n}</span> {e(s)}</li>' for s, n in sk["top"])
         cov = [[p, c["applies"], c["present"], pct(c["rate"])] for p, c in t["coverage"].items()]
         con = t["contradictions"]
-        tr, mem = t["trajectory"], t["memory"]
+        tr, mem, stop = t["trajectory"], t["memory"], t["stop_distance"]
         return (
             _table(["sentences", "skeletons", "top-20 share"], [[f"{sk['sentences']:,}", f"{sk['skeletons']:,}",
                                                                   pct(sk["top_share"])]])
@@ -274,6 +274,11 @@ def _teaching_section(audits: Sequence[Audit]) -> str:
             + _table(["contradiction", "texts"], [[k, v] for k, v in con.items()])
             + _table(["label check", "value"], [[k, v if not isinstance(v, float) else num(v, 3)]
                                                 for k, v in tr.items()])
+            + _table(["stop labels (goal tasks)", "stops", "median m", "p95 m", "max m",
+                      f"within {stop['view_radius_m']:.1f} m"],
+                     [[", ".join(f"{k} {v}" for k, v in stop["by_task"].items()) or "none", stop["stops"],
+                       num(stop["median_m"], 2), num(stop["p95_m"], 2), num(stop["max_m"], 2),
+                       pct(stop["share_within"])]])
             + _table(["memory (last step of each episode)", "value"],
                      [[k, v if not isinstance(v, float) else num(v, 2)] for k, v in mem.items()])
             + (f'<p class="warn">By construction: {e(t["by_construction"])}</p>' if t["by_construction"] else "")
@@ -281,7 +286,10 @@ def _teaching_section(audits: Sequence[Audit]) -> str:
               "described things replaced by placeholders. Distinct-n over the first words of the reasoning only "
               "(it falls with corpus size; the reference is plain prose cut to at most the same count). A part "
               "applies to every think step, except visited rooms: goal tasks with a non-empty memory. The action "
-              "counts when its reason names a room, object, doorway, goal or target.</p>")
+              "counts when its reason names a room, object, doorway, goal or target. Stop labels: the distance "
+              "from the robot at each stop to the nearest goal-category object's footprint in the rebuilt "
+              "apartment (the expert stops at a view point, within the radius shown). Memory: a room noted as "
+              "searched counts as revisited when a later think step is in it again after one in another room.</p>")
 
     return _section("teaching", "Reasoning that teaches", _columns(audits, cell))
 
@@ -345,6 +353,7 @@ def _frames_html(a: Audit, view: AnnotationView, frames: int) -> str:
 
 def _sample_card(a: Audit, view: AnnotationView, frames: int) -> str:
     ds = a.dataset
+    view = ds.with_text(view)
     row = ds.rows[view.index]
     episode = ds.episodes[row["episode_id"]]
     indices = ds.episode_rows(view.index)

@@ -8,7 +8,7 @@ from __future__ import annotations
 import math
 import re
 from collections import Counter
-from collections.abc import Iterable, Sequence
+from collections.abc import Iterable
 from pathlib import Path
 from typing import Any
 
@@ -143,7 +143,7 @@ def applicable_parts(row: dict[str, Any]) -> tuple[str, ...]:
     return tuple(parts)
 
 
-def coverage(items: Sequence[tuple[str, dict[str, Any]]]) -> dict[str, dict[str, Any]]:
+def coverage(items: Iterable[tuple[str, dict[str, Any]]]) -> dict[str, dict[str, Any]]:
     """For (think text, row) pairs: per part, the share of think steps where it applies that have it."""
     have: Counter[str] = Counter()
     apply: Counter[str] = Counter()
@@ -157,14 +157,21 @@ def coverage(items: Sequence[tuple[str, dict[str, Any]]]) -> dict[str, dict[str,
 
 
 # --- contradictions --------------------------------------------------------------------------------------------
-def contradiction_figures(items: Sequence[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
+def contradiction_figures(items: Iterable[tuple[str, dict[str, Any]]]) -> dict[str, Any]:
     """Counts of the `consistency` filter's text rules over (think text, row) pairs (rows give stop and task)."""
-    found = [contradictions(text, row["stop"], row["task"]) for text, row in items]
-    return {"texts": len(items), "with_any": sum(bool(f) for f in found), **Counter(c for f in found for c in f)}
+    texts = with_any = 0
+    found: Counter[str] = Counter()
+    for text, row in items:
+        reasons = contradictions(text, row["stop"], row["task"])
+        texts += 1
+        with_any += bool(reasons)
+        found.update(reasons)
+    return {"texts": texts, "with_any": with_any, **found}
 
 
 # --- trajectories and memory ---------------------------------------------------------------------------------
 SLIP_DEG = 30.0  # a segment "slips" when the heading and the direction of travel differ by more than this
+SLIP_BIN_DEG = 0.01
 _MEMORY_ROOM = re.compile(r"\b(living room|kitchen|bedroom|bathroom|office|corridor|room) (\d+)\b", re.IGNORECASE)
 _MEMORY_ENTRY = re.compile(r"\[step \d+\] ")
 _SEARCHED_NOTE = re.compile(r"\b(searched|ruled out|checked)\b", re.IGNORECASE)
@@ -173,15 +180,17 @@ _SEARCHED_NOTE = re.compile(r"\b(searched|ruled out|checked)\b", re.IGNORECASE)
 def trajectory_figures(rows: Iterable[dict[str, Any]]) -> dict[str, Any]:
     """Label checks from the rows alone: heading slip along each label, turn labels against where the label goes,
     stand-still stops (a stop that does not end the episode) and waits that move."""
-    slips: list[float] = []
-    turns = contradicted = mid_stops = moving_waits = labels = 0
+    slips: Counter[int] = Counter()  # in SLIP_BIN_DEG bins: a median to within a bin, in memory that does not grow
+    turns = contradicted = mid_stops = moving_waits = labels = over = 0
     for row in rows:
         points = [(0.0, 0.0, 0.0), *[tuple(p) for p in row["trajectory"]]]
         labels += 1
         for (x0, y0, t0), (x1, y1, _t1) in zip(points, points[1:], strict=False):
             if math.hypot(x1 - x0, y1 - y0) > 0.05:
                 travel = math.atan2(y1 - y0, x1 - x0)
-                slips.append(abs(math.degrees(math.atan2(math.sin(travel - t0), math.cos(travel - t0)))))
+                slip = abs(math.degrees(math.atan2(math.sin(travel - t0), math.cos(travel - t0))))
+                slips[int(slip / SLIP_BIN_DEG)] += 1
+                over += slip > SLIP_DEG
         manoeuvre, second = row["expert_manoeuvre"], points[min(2, len(points) - 1)]
         if manoeuvre in ("turn left", "turn right"):
             turns += 1
@@ -189,33 +198,86 @@ def trajectory_figures(rows: Iterable[dict[str, Any]]) -> dict[str, Any]:
                 manoeuvre == "turn right" and second[1] > 0.1)
         mid_stops += manoeuvre == "stop" and not row["stop"]
         moving_waits += manoeuvre == "wait" and any(math.hypot(p[0], p[1]) > 0.05 for p in points)
-    slips.sort()
-    return {"labels": labels, "segments": len(slips),
-            "median_slip_deg": slips[len(slips) // 2] if slips else None,
-            "slip_over_30": sum(s > SLIP_DEG for s in slips) / len(slips) if slips else None,
+    segments = sum(slips.values())
+    return {"labels": labels, "segments": segments, "median_slip_deg": _median_bin(slips, segments),
+            "slip_over_30": over / segments if segments else None,
             "turn_labels": turns, "turn_against_motion": contradicted, "stop_without_end": mid_stops,
             "wait_that_moves": moving_waits}
 
 
-def memory_figures(rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    """What memory holds at the last step of each episode: entries, rooms named by identity, rooms noted as
-    searched; and how often a room's entry repeats within one memory (one entry per room means none)."""
-    last: dict[str, str] = {}
+def _median_bin(bins: Counter[int], total: int) -> float | None:
+    """The centre of the bin that holds the middle value (element total // 2 in sorted order)."""
+    seen = 0
+    for b in sorted(bins):
+        seen += bins[b]
+        if seen > total // 2:
+            return (b + 0.5) * SLIP_BIN_DEG
+    return None
+
+
+def _rooms(text: str) -> list[tuple[str, str]]:
+    return [(kind.lower(), number) for kind, number in _MEMORY_ROOM.findall(text)]
+
+
+class _EpisodeMemory:
+    """One episode's memory, followed step by step: the rooms its memory notes as searched before each think step,
+    and the rooms re-entered after that note: a think step whose summary (which names the room it was written in
+    first) is in such a room, after a think step in another room."""
+
+    def __init__(self) -> None:
+        self.searched: set[tuple[str, str]] = set()
+        self.revisited: set[tuple[str, str]] = set()
+        self.memory = ""
+        self.room: tuple[str, str] | None = None  # the room of the last think step
+
+    def step(self, row: dict[str, Any]) -> None:
+        self.memory = row["memory"] or ""
+        if not row["think"]:
+            return
+        for part in _MEMORY_ENTRY.split(self.memory):
+            named = _rooms(part)
+            if named and _SEARCHED_NOTE.search(part):
+                self.searched.add(named[0])
+        here = (_rooms(row["summary"] or "") or [None])[0]
+        if here is not None and here != self.room:
+            if here in self.searched:
+                self.revisited.add(here)
+            self.room = here
+
+    def last(self) -> tuple[int, int, int, int]:
+        """At the episode's last step: entries, rooms named, searched notes, rooms named twice."""
+        parts = [p for p in _MEMORY_ENTRY.split(self.memory) if p]
+        named = [_rooms(p)[0] for p in parts if _rooms(p)]
+        return len(parts), len(set(named)), sum(bool(_SEARCHED_NOTE.search(p)) for p in parts), \
+            len(named) - len(set(named))
+
+
+def memory_figures(rows: Iterable[dict[str, Any]]) -> dict[str, Any]:
+    """What memory holds at the last step of each episode (entries, rooms named by identity, rooms noted as
+    searched, a room's entry repeated within one memory), and whether memory is acted on: of the rooms noted as
+    searched, how many the robot thought in again later (a revisit) and how many it kept out of (avoided). Rows in
+    order, each episode's rows together (as shards store them); one episode is held at a time."""
+    ends: list[tuple[int, int, int, int]] = []
+    searched = revisited = 0
+    episode, current = None, _EpisodeMemory()
     for row in rows:
-        last[row["episode_id"]] = row["memory"] or ""
-    entries, rooms, searched, duplicated = [], [], 0, 0
-    for memory in last.values():
-        parts = [p for p in _MEMORY_ENTRY.split(memory) if p]
-        entries.append(len(parts))
-        named = [tuple(m.lower() for m in _MEMORY_ROOM.search(p).groups()) for p in parts if _MEMORY_ROOM.search(p)]
-        rooms.append(len(set(named)))
-        duplicated += len(named) - len(set(named))
-        searched += sum(bool(_SEARCHED_NOTE.search(p)) for p in parts)
-    n = len(last)
-    return {"episodes": n, "entries_mean": sum(entries) / n if n else None,
-            "entries_max": max(entries, default=0), "rooms_named_mean": sum(rooms) / n if n else None,
-            "entries_naming_a_room": sum(rooms), "searched_notes": searched,
-            "same_room_twice": duplicated}
+        if row["episode_id"] != episode:
+            if episode is not None:
+                ends.append(current.last())
+                searched, revisited = searched + len(current.searched), revisited + len(current.revisited)
+            episode, current = row["episode_id"], _EpisodeMemory()
+        current.step(row)
+    if episode is not None:
+        ends.append(current.last())
+        searched, revisited = searched + len(current.searched), revisited + len(current.revisited)
+    n = len(ends)
+    return {"episodes": n, "entries_mean": sum(e[0] for e in ends) / n if n else None,
+            "entries_max": max((e[0] for e in ends), default=0),
+            "rooms_named_mean": sum(e[1] for e in ends) / n if n else None,
+            "entries_naming_a_room": sum(e[1] for e in ends), "searched_notes": sum(e[2] for e in ends),
+            "same_room_twice": sum(e[3] for e in ends), "rooms_noted_searched": searched,
+            "searched_rooms_revisited": revisited,
+            "revisits_avoided": (searched - revisited) / searched if searched else None}
 
 
 BY_CONSTRUCTION = {
@@ -227,12 +289,13 @@ BY_CONSTRUCTION = {
 }
 
 
-def teaching_figures(items: Sequence[tuple[str, dict[str, Any]]], rows: Sequence[dict[str, Any]],
+def teaching_figures(items: Iterable[tuple[str, dict[str, Any]]], rows: Iterable[dict[str, Any]],
                      annotator: str) -> dict[str, Any]:
-    """Every figure of the section "reasoning that teaches", for kept (think text, row) pairs."""
-    texts = [t for t, _ in items]
+    """Every figure of the section "reasoning that teaches", for kept (think text, row) pairs. Each figure is
+    one pass: `items` and `rows` may be streams that start again on every iteration (they are never held)."""
     note = next((v for k, v in BY_CONSTRUCTION.items() if annotator.startswith(k)), "")
-    return {"skeletons": skeleton_figures(texts), "size_matched": size_matched_distinct(texts),
+    return {"skeletons": skeleton_figures(t for t, _ in items),
+            "size_matched": size_matched_distinct(t for t, _ in items),
             "reference": reference_distinct(),
             "coverage": coverage(items), "contradictions": contradiction_figures(items),
             "trajectory": trajectory_figures(rows), "memory": memory_figures(rows), "by_construction": note}
