@@ -10,14 +10,14 @@ from sim.metrics import MAX_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS
 from sim.tasks import VISIBLE_FRACTION
 
-VISIBILITY_METHODS = ("segmentation", "rays")
+VISIBILITY_METHODS = ("merged", "segmentation", "rays")
 
 
 @dataclass(frozen=True)
 class VisibilityConfig:
     """How visibility facts are measured. Bad values raise ValueError naming the field."""
 
-    method: str = "segmentation"
+    method: str = "merged"
     resolution: int | None = 160  # samples along the frame's longer side; None: the frame's own pixels
 
     def __post_init__(self) -> None:

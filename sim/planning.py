@@ -31,6 +31,19 @@ class Field:
     distance: np.ndarray  # (H, W) metres, inf where unreachable
     predecessors: np.ndarray  # per free node, -9999 at sources / unreachable
 
+    def __post_init__(self) -> None:
+        self._tree: list[int] | None = None
+
+    def walk(self, node: int) -> list[int]:
+        """`node` and its predecessors down to the source (the tree as a list: numpy scalar reads, one per node
+        of every path, cost more than the list once)."""
+        if self._tree is None:
+            self._tree = self.predecessors.tolist()
+        tree, nodes = self._tree, [node]
+        while (node := tree[node]) >= 0:
+            nodes.append(node)
+        return nodes
+
 
 class NavGrid:
     def __init__(self, layout: Layout, radius: float, resolution: float = GRID_RESOLUTION):
@@ -138,9 +151,7 @@ class NavGrid:
         node = int(self._node[r, c])
         if node < 0 or not np.isfinite(fld.distance[r, c]):
             return np.zeros((0, 2))
-        nodes = [node]
-        while fld.predecessors[nodes[-1]] >= 0:
-            nodes.append(int(fld.predecessors[nodes[-1]]))
+        nodes = fld.walk(node)
         rr, cc = np.divmod(self._cells[nodes], self.shape[1])
         return np.stack([self.bounds.x0 + (cc + 0.5) * self.res, self.bounds.y0 + (rr + 0.5) * self.res], axis=1)
 

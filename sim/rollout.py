@@ -108,7 +108,7 @@ TURN_IN_PLACE_DEG = 60.0  # with a larger heading error the robot stops and turn
 
 
 def _rate_limited(current: float, wanted: float, bound: float, rate: float, dt: float) -> float:
-    return float(np.clip(np.clip(wanted, current - rate * dt, current + rate * dt), -bound, bound))
+    return float(min(max(min(max(wanted, current - rate * dt), current + rate * dt), -bound), bound))
 
 
 def track_expert_poses(spec: EpisodeSpec, cfg: RolloutConfig, limits: NMPCConfig | None = None) -> list[Pose]:
@@ -142,7 +142,7 @@ def track_expert_poses(spec: EpisodeSpec, cfg: RolloutConfig, limits: NMPCConfig
             s = max(s, float(s_route[near[np.argmin(np.hypot(route[near, 0] - pose.x, route[near, 1] - pose.y))]]))
             gap = s_target - FOLLOW_GAP - s
             too_close = math.hypot(tx - pose.x, ty - pose.y) < MIN_FOLLOW_DISTANCE + 0.1
-            wanted_v = 0.0 if too_close else float(np.clip(v_target + FOLLOW_GAIN * gap, 0.0, limits.v_max))
+            wanted_v = 0.0 if too_close else min(max(float(v_target + FOLLOW_GAIN * gap), 0.0), limits.v_max)
             if wanted_v > 0.05 or v > 0.05:
                 ax, ay = at(min(s + FOLLOW_LOOKAHEAD, s_target - MIN_FOLLOW_DISTANCE))
                 heading = math.atan2(ay - pose.y, ax - pose.x) if math.hypot(ax - pose.x, ay - pose.y) > 0.05 \

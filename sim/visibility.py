@@ -1,30 +1,77 @@
 """Which instances a frame shows, and how much of it each covers, without a second full-resolution render.
 
 A stored step needs only its RGB frame; the visibility facts (instances in view, their pixel fractions, the
-goal's visibility) are bookkeeping. Both methods give a small label image, a geom label per sample on a grid
+goal's visibility) are bookkeeping. Every method gives a small label image, a geom label per sample on a grid
 through the frame's pixel centres, whose label shares stand for the instances' pixel fractions:
 
-- `segmentation`: the segmentation pass drawn at `resolution` pixels (the frame's longer side) right after the RGB
-  pass, reusing its scene update and GL context; `resolution: None` draws it at the frame's own size, the
-  reference the cheap settings are checked against;
+- `merged` (the default): a segmentation pass at `resolution` pixels (the frame's longer side) of a stand-in model
+  (`merged_mjcf`): each instance or person one mesh, tessellated as MuJoCo draws its primitives, every wall one
+  mesh, no floor or ceiling. On llvmpipe a pass costs about 10 us per geom drawn beside its pixels, and an instance
+  is a handful of primitives, so this draws the same labels (all but a rare edge pixel) for about 0.6x the cost
+  of the same pass over the rendered model;
+- `segmentation`: the segmentation pass of the rendered model itself, right after the RGB pass, reusing its scene
+  update; `resolution: None` draws it at the frame's own size, the reference the cheap settings are checked
+  against;
 - `rays`: `mj_multiRay` from the camera through a `resolution`-wide grid of pixel centres, no GL at all.
 
-`bench/visibility_agreement.py` measures both against full-resolution segmentation and prices them. Chosen by
-that measurement (3,728 frames of every task in 7 apartments at 224 px, 1 % threshold): `segmentation` at 160 px
-agrees on 98.7 % of the (frame, instance) pairs above the threshold in either and on 99.9 % of goal-visible flags;
-96 px (98.0 %) and 128 px (98.2 %) sit on the 98 % bar and miss it in some apartments. On llvmpipe a pass costs per
-triangle, hardly per pixel (160 px costs about 1.2x the 96 px pass), while rays cost about 2 us each: a 32x32
-grid already costs more than the 160 px pass and agrees on only 93 %.
+`bench/visibility_agreement.py` measures them against full-resolution segmentation and prices them. Chosen by
+that measurement (5,200 frames of every task in 7 apartments at 224 px, half the goal episodes exploring, 1 %
+threshold): `merged` at 160 px agrees on 98.7 % of the (frame, instance) pairs above the threshold in either and on
+99.9 % of goal-visible flags (144 px: 98.6 %, 128 px: 98.1 %, 112 px and 96 px: 97.9 %, below the 98 % bar).
+Rays cost about 2 us each: a 32x32 grid costs more than the 160 px pass and agrees on only 93 %.
 """
 
 from __future__ import annotations
 
+import functools
 import math
 
 import mujoco
 import numpy as np
 
 from sim.config import VisibilityConfig as VisibilityConfig  # re-exported: the method's settings
+from sim.layout import WALL_HEIGHT
+
+HIDDEN_GROUP = 5  # a geom group MjvOption does not draw by default
+
+
+class CulledView:
+    """A fixed camera whose scene updates hand MuJoCo only the geoms whose bounding sphere meets its view frustum.
+
+    llvmpipe's cost is per geom drawn, and a geom outside the frustum adds no pixel, so the frames are the same
+    bytes for a fraction of the cost (about a third of an apartment's geoms are in view at a time).
+    """
+
+    def __init__(self, model: mujoco.MjModel, camera: str, width: int, height: int) -> None:
+        self.camera = mujoco.MjvCamera()
+        self.camera.type = mujoco.mjtCamera.mjCAMERA_FIXED.value
+        self.camera.fixedcamid = model.camera(camera).id
+        self.option = mujoco.MjvOption()
+        half_y = math.radians(float(model.cam_fovy[self.camera.fixedcamid])) / 2
+        half_x = math.atan(math.tan(half_y) * width / height)
+        self._half_fov = ((math.cos(half_x), math.sin(half_x)), (math.cos(half_y), math.sin(half_y)))
+
+    def in_view(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
+        """Per geom: may its bounding sphere reach into the camera's view frustum (conservative)."""
+        cam = self.camera.fixedcamid
+        local = (data.geom_xpos - data.cam_xpos[cam]) @ data.cam_xmat[cam].reshape(3, 3)
+        ahead, radius = -local[:, 2], model.geom_rbound  # the camera looks along its -z axis
+        (cos_x, sin_x), (cos_y, sin_y) = self._half_fov
+        return ((radius == 0) | (ahead + radius > 0)
+                & (np.abs(local[:, 0]) * cos_x - ahead * sin_x <= radius)
+                & (np.abs(local[:, 1]) * cos_y - ahead * sin_y <= radius))
+
+    def update(self, model: mujoco.MjModel, data: mujoco.MjData, scene: mujoco.MjvScene) -> np.ndarray:
+        """Fill `scene` with the geoms in view of the posed `data` (kinematics and camlight done); their ids."""
+        groups = model.geom_group.copy()
+        in_view = self.in_view(model, data)
+        model.geom_group[~in_view] = HIDDEN_GROUP
+        try:
+            mujoco.mjv_updateScene(model, data, self.option, None, self.camera, mujoco.mjtCatBit.mjCAT_ALL.value,
+                                   scene)
+        finally:
+            model.geom_group[:] = groups
+        return np.flatnonzero(in_view)
 
 
 def segmentation_labels(pixels: np.ndarray, scene: mujoco.MjvScene, geom_label: np.ndarray,
@@ -36,9 +83,9 @@ def segmentation_labels(pixels: np.ndarray, scene: mujoco.MjvScene, geom_label: 
     every scene geom back when the scene holds exactly those.
     """
     if drawn is not None and scene.ngeom == len(drawn):
-        seg_label = np.concatenate([[-1], geom_label[drawn]]).astype(np.int32)
+        seg_label = np.concatenate([[-1], geom_label[drawn]]).astype(np.intp)
     else:
-        seg_label = np.full(scene.ngeom + 1, -1, dtype=np.int32)
+        seg_label = np.full(scene.ngeom + 1, -1, dtype=np.intp)
         geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
         for g in scene.geoms[: scene.ngeom]:
             if g.segid >= 0 and g.objtype == geom_type:
@@ -72,3 +119,186 @@ class RayGrid:
         mujoco.mj_multiRay(self.model, data, data.cam_xpos[self.camera_id].copy(), vec, self._geomgroup, True, -1,
                            self._geomid, self._dist, None, self.cols * self.rows, cutoff)
         return geom_label[self._geomid].reshape(self.rows, self.cols).astype(np.int32)
+
+
+SLICES, STACKS = 12, 6  # the tessellation of the rendered model (mjcf.py's numslices / numstacks)
+
+
+def _lathe(profile: list[tuple[float, float]], slices: int = SLICES) -> tuple[np.ndarray, np.ndarray]:
+    """A solid of revolution about z: `profile` is (z, radius) bottom to top, radius 0 at a pole."""
+    angles = np.arange(slices) * (2 * math.pi / slices)
+    ring = np.stack([np.cos(angles), np.sin(angles)], axis=1)
+    verts, rings = [], []
+    for z, r in profile:
+        start = len(verts)
+        if r == 0:
+            verts.append((0.0, 0.0, z))
+            rings.append([start] * slices)
+        else:
+            verts += [(r * c, r * s, z) for c, s in ring]
+            rings.append(list(range(start, start + slices)))
+    faces = []
+    for lo, hi in zip(rings[:-1], rings[1:], strict=False):
+        for k in range(slices):
+            a, b, c, d = lo[k], lo[(k + 1) % slices], hi[(k + 1) % slices], hi[k]
+            if a != b:
+                faces.append((a, b, c))
+            if c != d:
+                faces.append((a, c, d))
+    return np.array(verts), np.array(faces)
+
+
+def _sphere_profile(lo: float, hi: float, stacks: int) -> list[tuple[float, float]]:
+    """(z, radius) rings of the unit sphere from latitude `lo` to `hi` (radians), poles closed."""
+    lats = np.linspace(lo, hi, stacks + 1)
+    return [(math.sin(a), 0.0 if abs(abs(a) - math.pi / 2) < 1e-9 else math.cos(a)) for a in lats]
+
+
+@functools.cache
+def _unit_mesh(geom_type: int) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(vertices, faces, side) of a primitive at unit size; `side` (-1, 0, 1) says which half of a capsule a
+    vertex belongs to, the half its cylinder's half-length shifts it by."""
+    t = mujoco.mjtGeom
+    if geom_type == t.mjGEOM_BOX:
+        corners = np.array([(x, y, z) for x in (-1, 1) for y in (-1, 1) for z in (-1, 1)], dtype=float)
+        faces = np.array([(0, 2, 6), (0, 6, 4), (1, 5, 7), (1, 7, 3), (0, 4, 5), (0, 5, 1),
+                          (2, 3, 7), (2, 7, 6), (0, 1, 3), (0, 3, 2), (4, 6, 7), (4, 7, 5)])
+        return corners, faces, np.zeros(8)
+    if geom_type == t.mjGEOM_CYLINDER:
+        verts, faces = _lathe([(-1.0, 0.0), (-1.0, 1.0), (1.0, 1.0), (1.0, 0.0)])
+        return verts, faces, np.zeros(len(verts))
+    if geom_type == t.mjGEOM_CAPSULE:
+        lower, upper = _sphere_profile(-math.pi / 2, 0.0, STACKS // 2), _sphere_profile(0.0, math.pi / 2, STACKS // 2)
+        verts, faces = _lathe(lower + upper)
+        side = np.repeat([-1.0, 1.0], [1 + SLICES * (len(lower) - 1), 1 + SLICES * (len(upper) - 1)])
+        return verts, faces, side
+    if geom_type in (t.mjGEOM_SPHERE, t.mjGEOM_ELLIPSOID):
+        verts, faces = _lathe(_sphere_profile(-math.pi / 2, math.pi / 2, STACKS))
+        return verts, faces, np.zeros(len(verts))
+    raise ValueError(f"no mesh for geom type {geom_type}")
+
+
+def primitive_mesh(geom_type: int, size: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Vertices and outward triangles of a MuJoCo primitive in its own frame, tessellated as it is drawn."""
+    verts, faces, side = _unit_mesh(geom_type)
+    t = mujoco.mjtGeom
+    if geom_type in (t.mjGEOM_BOX, t.mjGEOM_ELLIPSOID):
+        return verts * size[:3], faces
+    if geom_type == t.mjGEOM_SPHERE:
+        return verts * size[0], faces
+    if geom_type == t.mjGEOM_CYLINDER:
+        return verts * (size[0], size[0], size[1]), faces
+    shifted = verts * size[0]  # a capsule: hemispheres of its radius, half-length apart
+    shifted[:, 2] += side * size[1]
+    return shifted, faces
+
+
+def _floats(values: np.ndarray) -> str:
+    """Numbers as MJCF text (rounded in C: formatting thousands of vertices one by one takes tens of ms)."""
+    flat = np.asarray(values, dtype=float).ravel().tolist()
+    return ("%.5f " * len(flat) % tuple(flat)).rstrip()
+
+
+NO_CONTACT = 'contype="0" conaffinity="0"'  # drawn only: the compiler then skips the meshes' convex hulls
+
+
+def merged_mjcf(model: mujoco.MjModel, geom_label: np.ndarray, cols: int, rows: int) -> tuple[str, list[int]]:
+    """A stand-in model for visibility: one mesh per labelled body, one mesh for every wall, no floor or ceiling.
+
+    Instances are a handful of primitives each, and on llvmpipe a pass costs per geom drawn, so drawing each
+    instance as one geom makes the segmentation pass several times cheaper for the same pixels. Floors and
+    ceilings lie outside the band [0, wall top] that holds every instance and the camera: they can hide nothing.
+    Returns the MJCF and the label of each geom in it, in geom order.
+    """
+    data = mujoco.MjData(model)
+    mujoco.mj_kinematics(model, data)
+    rot = np.empty(9)
+    bodies: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
+    walls: list[tuple[np.ndarray, np.ndarray]] = []
+    for g in range(model.ngeom):
+        verts, faces = primitive_mesh(int(model.geom_type[g]), model.geom_size[g])
+        if geom_label[g] >= 0:  # in its body's frame
+            mujoco.mju_quat2Mat(rot, model.geom_quat[g])
+            bodies.setdefault(int(model.geom_bodyid[g]), []).append((verts @ rot.reshape(3, 3).T + model.geom_pos[g],
+                                                                     faces))
+        else:  # in the world's
+            world = verts @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
+            if world[:, 2].max() > 1e-6 and world[:, 2].min() < WALL_HEIGHT - 1e-6:
+                walls.append((world, faces))
+
+    def mesh(name: str, parts: list[tuple[np.ndarray, np.ndarray]]) -> str:
+        offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
+        verts = np.concatenate([v for v, _ in parts])
+        faces = np.concatenate([f + o for (_, f), o in zip(parts, offsets, strict=True)])
+        return (f'<mesh name="{name}" vertex="{_floats(verts)}" '
+                f'face="{" ".join(map(str, faces.ravel().tolist()))}"/>')
+
+    assets = [mesh(f"body{b}", parts) for b, parts in bodies.items()]
+    labels = [int(geom_label[model.body_geomadr[b]]) for b in bodies]
+    mocap = {b: ' mocap="true"' if model.body_mocapid[b] >= 0 else "" for b in bodies}  # people move per step
+    xml = [f'<body name="body{b}" pos="{_floats(model.body_pos[b])}" quat="{_floats(model.body_quat[b])}"{mocap[b]}>'
+           f'<geom type="mesh" mesh="body{b}" {NO_CONTACT}/></body>' for b in bodies]
+    if walls:
+        assets.append(mesh("walls", walls))
+        xml.insert(0, f'<geom type="mesh" mesh="walls" {NO_CONTACT}/>')
+        labels.insert(0, -1)
+    cam = model.camera("head")
+    robot = int(model.cam_bodyid[cam.id])
+    xml.append(f'<body name="body{robot}" pos="{_floats(model.body_pos[robot])}" mocap="true">'
+               f'<camera name="head" pos="{_floats(model.cam_pos[cam.id])}" quat="{_floats(model.cam_quat[cam.id])}" '
+               f'fovy="{float(model.cam_fovy[cam.id]):.6f}"/></body>')
+    return f"""<mujoco>
+  <statistic extent="{model.stat.extent:.6f}" center="0 0 0"/>
+  <visual>
+    <global offwidth="{cols}" offheight="{rows}"/>
+    <quality offsamples="0" shadowsize="0"/>
+    <map znear="{model.vis.map.znear:.6f}" zfar="{model.vis.map.zfar:.6f}"/>
+  </visual>
+  <asset>{"".join(assets)}</asset>
+  <worldbody>{"".join(xml)}</worldbody>
+</mujoco>
+""", labels
+
+
+class MergedView:
+    """The segmentation pass drawn from `merged_mjcf`'s stand-in model, posed as the rendered model is posed."""
+
+    def __init__(self, model: mujoco.MjModel, geom_label: np.ndarray, cols: int, rows: int) -> None:
+        xml, labels = merged_mjcf(model, geom_label, cols, rows)
+        self.model = mujoco.MjModel.from_xml_string(xml)
+        self.data = mujoco.MjData(self.model)
+        self.geom_label = np.append(np.array(labels, dtype=np.int64), -1)
+        # mocap ids of the rendered model's mocap bodies (robot, people) in the stand-in, by name
+        self._mocap = np.array([model.body_mocapid[int(self.model.body(b).name.removeprefix("body"))]
+                                for b in range(self.model.nbody) if self.model.body_mocapid[b] >= 0])
+        self._order = np.array([self.model.body_mocapid[b] for b in range(self.model.nbody)
+                                if self.model.body_mocapid[b] >= 0])
+        self.scene = mujoco.MjvScene(self.model, maxgeom=self.model.ngeom + 8)
+        self._view = CulledView(self.model, "head", cols, rows)
+        self._rect = mujoco.MjrRect(0, 0, cols, rows)
+        self._pixels = np.empty((rows, cols, 3), dtype=np.uint8)
+        self._mjr: mujoco.MjrContext | None = None
+        flags = self.scene.flags  # this scene is only ever drawn in segmentation colours
+        flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
+
+    def labels(self, data: mujoco.MjData) -> np.ndarray:
+        """The label image of `data`'s state (its mocap bodies copied over), in the GL context made current."""
+        self.data.mocap_pos[self._order] = data.mocap_pos[self._mocap]
+        self.data.mocap_quat[self._order] = data.mocap_quat[self._mocap]
+        mujoco.mj_kinematics(self.model, self.data)
+        mujoco.mj_camlight(self.model, self.data)
+        drawn = self._view.update(self.model, self.data, self.scene)
+        if not (self.geom_label[drawn] >= 0).any():  # only walls in view: nothing to label, nothing to draw
+            return np.full(self._pixels.shape[:2], -1, dtype=np.intp)
+        if self._mjr is None:
+            self._mjr = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_50.value)
+        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr)
+        mujoco.mjr_render(self._rect, self.scene, self._mjr)
+        mujoco.mjr_readPixels(self._pixels, None, self._rect, self._mjr)
+        return segmentation_labels(self._pixels, self.scene, self.geom_label, drawn)
+
+    def close(self) -> None:
+        """Free the render context (the GL context it lives in made current by the caller)."""
+        if self._mjr is not None:
+            self._mjr.free()
+            self._mjr = None

@@ -13,10 +13,9 @@ from sim.layout import Layout
 from sim.metrics import MIN_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS, PARKED_Z, PERSON_SLOTS, CameraPreset, build_mjcf
 from sim.records import Pose, VisibleInstance, wrap
-from sim.visibility import RayGrid, VisibilityConfig, segmentation_labels
+from sim.visibility import CulledView, MergedView, RayGrid, VisibilityConfig, segmentation_labels
 
 MIN_VISIBLE_FRACTION = MIN_VIEW_FRACTION  # one threshold for "visible" everywhere: about 100 px at 224x224
-HIDDEN_GROUP = 5  # a geom group MjvOption does not draw by default
 RAY_CUTOFF = 50.0  # metres, the far clipping plane: rays see what the camera sees
 
 
@@ -50,14 +49,8 @@ class World:
         self._gl: mujoco.GLContext | None = None
         self._mjr: mujoco.MjrContext | None = None
         self._scene = mujoco.MjvScene(self.model, maxgeom=10000)
-        self._option = mujoco.MjvOption()
-        self._camera = mujoco.MjvCamera()
-        self._camera.type = mujoco.mjtCamera.mjCAMERA_FIXED.value
-        self._camera.fixedcamid = self.model.camera("head").id
+        self._view = CulledView(self.model, "head", width, height)
         self._rect = mujoco.MjrRect(0, 0, width, height)
-        half_y = math.radians(float(self.model.cam_fovy[self._camera.fixedcamid])) / 2
-        half_x = math.atan(math.tan(half_y) * width / height)
-        self._half_fov = ((math.cos(half_x), math.sin(half_x)), (math.cos(half_y), math.sin(half_y)))
         self._robot_mocap = self.model.body_mocapid[self.model.body("robot").id]
         self._person_mocap = [self.model.body_mocapid[self.model.body(f"person/{k}").id]
                               for k in range(PERSON_SLOTS)]
@@ -72,6 +65,7 @@ class World:
             body_label[self.model.body(f"person/{k}").id] = len(layout.instances) + k
         self._geom_label = np.append(body_label[self.model.geom_bodyid], -1)  # index -1 (background) -> -1
         self._ray_grids: dict[VisibilityConfig, RayGrid] = {}
+        self._merged: dict[tuple[int, int], MergedView] = {}
         self._drawn = np.arange(self.model.ngeom)  # model geoms in the scene of the last render
         self._centers = np.array([[i.x, i.y] for i in layout.instances] + [[0.0, 0.0]] * PERSON_SLOTS)
         self.park_everyone()
@@ -91,6 +85,8 @@ class World:
     def close(self) -> None:
         if self._mjr is not None:
             self._gl.make_current()
+            for view in self._merged.values():
+                view.close()
             self._mjr.free()
             self._mjr = self._gl = None
 
@@ -138,33 +134,13 @@ class World:
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
         con = self._context()
-        # llvmpipe's cost is per geom drawn: hand the scene only geoms whose bounding sphere meets the view
-        # frustum (about a third of an apartment's). Those outside add no pixel, so the frames are the same bytes.
-        groups = self.model.geom_group.copy()
-        in_view = self._in_view()
-        self._drawn = np.flatnonzero(in_view)
-        self.model.geom_group[~in_view] = HIDDEN_GROUP
-        try:
-            mujoco.mjv_updateScene(self.model, self.data, self._option, None, self._camera,
-                                   mujoco.mjtCatBit.mjCAT_ALL.value, self._scene)
-        finally:
-            self.model.geom_group[:] = groups
+        self._drawn = self._view.update(self.model, self.data, self._scene)
         rgb = np.empty((self.height, self.width, 3), dtype=np.uint8)
         mujoco.mjr_render(self._rect, self._scene, con)
         mujoco.mjr_readPixels(rgb, None, self._rect, con)
         rgb = rgb[::-1].copy()  # GL rows run bottom-up
         depth_img = self._depth(con) if depth else None
         return rgb, depth_img, self._labels(self.visibility, con) if segmentation else None
-
-    def _in_view(self) -> np.ndarray:
-        """Per geom: may its bounding sphere reach into the camera's view frustum (conservative)."""
-        cam = self._camera.fixedcamid
-        local = (self.data.geom_xpos - self.data.cam_xpos[cam]) @ self.data.cam_xmat[cam].reshape(3, 3)
-        ahead, radius = -local[:, 2], self.model.geom_rbound  # the camera looks along its -z axis
-        (cos_x, sin_x), (cos_y, sin_y) = self._half_fov
-        return ((radius == 0) | (ahead + radius > 0)
-                & (np.abs(local[:, 0]) * cos_x - ahead * sin_x <= radius)
-                & (np.abs(local[:, 1]) * cos_y - ahead * sin_y <= radius))
 
     def label_image(self, visibility: VisibilityConfig | None = None) -> np.ndarray:
         """The label image (-1: walls, floors, nothing) of the state last rendered, measured as `visibility`
@@ -176,9 +152,15 @@ class World:
         cols, rows = visibility.grid(self.width, self.height)
         if visibility.method == "rays":
             if visibility not in self._ray_grids:
-                self._ray_grids[visibility] = RayGrid(self.model, self._camera.fixedcamid, cols, rows, self.width,
-                                                      self.height, self._option.geomgroup)
+                self._ray_grids[visibility] = RayGrid(self.model, self._view.camera.fixedcamid, cols, rows, self.width,
+                                                      self.height, self._view.option.geomgroup)
             return self._ray_grids[visibility].labels(self.data, self._geom_label, RAY_CUTOFF)
+        if visibility.method == "merged":
+            if (cols, rows) not in self._merged:
+                self._merged[cols, rows] = MergedView(self.model, self._geom_label, cols, rows)
+            if con is None:
+                self._context()
+            return self._merged[cols, rows].labels(self.data)
         pixels = np.empty((rows, cols, 3), dtype=np.uint8)
         self._id_pass(mujoco.MjrRect(0, 0, cols, rows), con or self._context(), pixels, None)
         return segmentation_labels(pixels, self._scene, self._geom_label, self._drawn)
@@ -206,9 +188,9 @@ class World:
         return (d_coef / (buffer[::-1].astype(np.float64) + c_coef)).astype(np.float32)
 
     def pixel_fractions(self, labels: np.ndarray) -> dict[int, float]:
-        counts = np.bincount(labels.ravel() + 1, minlength=len(self.labels) + 1)[1:]
-        total = labels.size
-        return {k: float(c) / total for k, c in enumerate(counts) if c > 0}
+        counts = np.bincount((labels + 1).ravel(), minlength=len(self.labels) + 1)[1:]
+        seen = np.flatnonzero(counts)
+        return dict(zip(seen.tolist(), (counts[seen] / labels.size).tolist(), strict=True))
 
     def visible(self, pose: Pose, labels: np.ndarray,
                 min_fraction: float = MIN_VISIBLE_FRACTION) -> tuple[VisibleInstance, ...]:

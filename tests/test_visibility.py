@@ -2,11 +2,14 @@
 
 from __future__ import annotations
 
+import math
+
 import numpy as np
 import pytest
 
 from navdata.execution.units import rollout_config
 from navdata.recipe import RecipeError, load_yaml, parse_recipe, recipe_to_dict
+from sim.records import Pose
 from sim.rollout import RolloutConfig, Scene, make_specs, plan_goal_poses
 from sim.visibility import VisibilityConfig
 from sim.visibility_check import measure_agreement
@@ -97,3 +100,27 @@ def test_recipe_visibility_reaches_the_rollouts_and_the_manifest():
         parse_recipe(data)
     assert parse_recipe(load_yaml("manifests/mini.yaml")).camera.visibility.config() == VisibilityConfig()
 
+
+
+def test_merged_stand_in_labels_what_the_segmentation_pass_labels(scene_and_poses):
+    """One mesh per instance, walls merged, no floor or ceiling: at the same grid the label images are the
+    segmentation pass's but for a rare edge pixel, people included, and facing a wall from close by too."""
+    scene, poses = scene_and_poses
+    seg, merged = VisibilityConfig("segmentation", 64), VisibilityConfig("merged", 64)
+    with World(scene.layout, "habitat", 96, 96, merged) as world:
+        person = scene.layout.instances[0]
+        world.set_person(1, person.x + 0.6, person.y, 0.0)
+        agree, labelled = [], set()
+        for pose in poses:
+            _, _, labels = world.render(pose)
+            reference = world.label_image(seg)
+            assert labels.shape == reference.shape == (64, 64)
+            agree.append(np.mean(labels == reference))
+            assert set(np.unique(labels)) == set(np.unique(reference))
+            labelled |= set(np.unique(labels).tolist())
+        assert min(agree) > 0.995 and np.mean(agree) > 0.999
+        assert len(labelled) >= 6 and len(scene.layout.instances) + 1 in labelled  # instances and person slot 1
+        room = scene.layout.rooms[0].rect
+        wall = Pose(room.x0 + 0.3, room.center[1], math.pi)  # facing the room's west wall from 0.3 m
+        _, _, labels = world.render(wall)
+        assert np.array_equal(labels, world.label_image(seg))
