@@ -14,7 +14,8 @@ Rates are wall-clock: on a shared machine they fall with other load (the 1-minut
 each preset is recorded beside its rates).
 
 Prints a table, then on its last line JSON: per-preset rates, ratio, load average and peak RSS so far (this
-process and its loader workers: run one preset per call for a per-preset peak), CPU count.
+process and its loader workers: run one preset per call for a per-preset peak), the training call's wall and CPU
+seconds (setup included; their ratio is the CPU share the run got), CPU count.
 
     python bench/train_throughput.py [--data out/mini] [--presets tiny,compact,smol] [--steps 30] [--batches 40]
                                      [--streaming] [--lm-layers K]
@@ -50,6 +51,12 @@ def loader_rate(loader, batches: int) -> float:
     return samples / (time.perf_counter() - started)
 
 
+def cpu_seconds() -> float:
+    """User + system CPU time of this process and its reaped children (the loader workers, once shut down)."""
+    return sum(u.ru_utime + u.ru_stime for u in (resource.getrusage(resource.RUSAGE_SELF),
+                                                 resource.getrusage(resource.RUSAGE_CHILDREN)))
+
+
 def peak_rss_mib() -> float:
     rss = max(resource.getrusage(who).ru_maxrss for who in (resource.RUSAGE_SELF, resource.RUSAGE_CHILDREN))
     return round(rss / 1024, 1)
@@ -70,14 +77,17 @@ def measure(preset: str, data: list[str], steps: int, batches: int, workers: int
         run = Path(tmp) / "run"
         prepared = prepare(cfg, data, run, progress=False)
         loader = loader_rate(make_loader(cfg, prepared.dataset), batches)
+        wall, cpu = time.perf_counter(), cpu_seconds()
         train(cfg, data, run, progress=False)
+        wall, cpu = time.perf_counter() - wall, cpu_seconds() - cpu
         lines = [json.loads(x) for x in (run / "metrics.jsonl").read_text().splitlines()]
     rates = [x["samples_per_s"] for x in lines if "samples_per_s" in x]
     trained = sum(rates) / len(rates) if rates else float("nan")
     return {"loader_samples_per_s": round(loader, 2), "train_samples_per_s": round(trained, 2),
             "loader_vs_train": round(loader / trained, 2), "batch_size": cfg.batch_size, "workers": workers,
             "steps": steps, "streaming": streaming, "lm_layers": cfg.model.lm_layers,
-            "load_average_1min": round(os.getloadavg()[0], 2), "peak_rss_mib_so_far": peak_rss_mib()}
+            "load_average_1min": round(os.getloadavg()[0], 2), "peak_rss_mib_so_far": peak_rss_mib(),
+            "train_call_wall_s": round(wall, 1), "train_call_cpu_s": round(cpu, 1)}
 
 
 def main() -> int:
