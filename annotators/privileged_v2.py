@@ -53,6 +53,7 @@ _LEADS = ("Right now", "At the moment", "From where I am", "In this frame", "As 
           "Judging from here", "From the camera", "With this frame", "Going by the view",
           "Here and now", "Standing here", "To my eye", "On this view", "From what I see", "As far as I can tell",
           "On a closer look", "For my part", "In any case")
+_OWN_OPENERS = ("According to", "Going by", "By the", "Finally", "At last", "Good,", "Earlier", "Before", "So far")
 # phrase-level variants applied across a text, each occurrence drawn on its own: contractions and synonyms
 _VARIANTS = (
     (re.compile(r"\bI am(?= [a-z])"), ("I am", "I'm")),
@@ -110,6 +111,7 @@ class _Writer:
         self.goal_seen = [v for v in ranked if v.instance_id in goal_ids]
         self.others = [v for v in ranked if v.instance_id not in goal_ids][:max_objects]
         self.here = self.f.room_id
+        self.openers: set[str] = set()  # openers this text has used
         self.named: set[str] = set()  # rooms this text has named, which it may then refer to by what they are
         self.known = {*self.f.rooms_visited, *self.f.rooms_ruled_out, self.f.next_room, self.here,
                       *(e.split(">", 1)[1] for e in self.f.exits_open)} - {""}
@@ -133,11 +135,13 @@ class _Writer:
         return text
 
     def lead(self, sentence: str, chance: float = 0.5) -> str:
-        """Sometimes put an opener in front of a sentence."""
-        if not sentence or sentence.startswith(_LEADS) or not self.maybe(chance):
+        """Sometimes put an opener in front of a sentence (not one that has its own, and each opener once a text)."""
+        if not sentence or sentence.startswith(_LEADS + _OWN_OPENERS) or not self.maybe(chance):
             return sentence
+        opener = self.rng.choice([o for o in _LEADS if o not in self.openers])
+        self.openers.add(opener)
         first, _, rest = sentence.partition(" ")
-        return f"{self.rng.choice(_LEADS)}, {first if first in ('I', 'I,') else first.lower()} {rest}".rstrip()
+        return f"{opener}, {first if first in ('I', 'I,') else first.lower()} {rest}".rstrip()
 
     def maybe(self, chance: float = 0.5) -> bool:
         return self.rng.random() < chance
