@@ -267,8 +267,8 @@ def test_report_renders_in_headless_chromium(built: tuple[Path, Path], tmp_path:
     page = cv2.imread(str(shot), cv2.IMREAD_COLOR)
     assert page is not None and page.shape[:2] == (6000, 1280)
     assert page.std() > 20, "a blank page"
-    # the first embedded frame is drawn at 128 x 128 CSS pixels: find it in the screenshot
-    first = re.search(r'src="data:image/jpeg;base64,([^"]+)"', out.read_text()).group(1)
+    # the first sample's step frame is drawn at 128 x 128 CSS pixels: find it in the screenshot
+    first = re.search(r'alt="step \d+" src="data:image/jpeg;base64,([^"]+)"', out.read_text()).group(1)
     frame = cv2.imdecode(np.frombuffer(base64.b64decode(first), np.uint8), cv2.IMREAD_COLOR)
     template = cv2.resize(frame, (124, 124), interpolation=cv2.INTER_LINEAR)  # inside its 2 px border
     score = cv2.matchTemplate(page, template, cv2.TM_CCOEFF_NORMED).max()
