@@ -20,6 +20,7 @@ from videoqa_fixtures import write_llava_source
 
 from navdata.build import build
 from navdata.cli import main
+from navdata.fsutil import remove_written
 from trainers.config import HistoryConfig, load_config
 from trainers.data import NavDataset, Source, collate, decode_jpeg, dynamic_fps, format_memory
 from trainers.model import build_model, loss_terms
@@ -169,6 +170,16 @@ def test_bad_config_data_or_output_is_one_line_and_exit_2(built: Path, tmp_path:
     assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
     assert main(["eval", "--policy", "checkpoint", "--task", "track", "--episodes", "1"]) == 2
     assert "--checkpoint" in _one_line_error(capsys)
+
+
+def test_every_file_a_training_run_writes_is_logged_as_navdata_s(built: Path, tmp_path: Path) -> None:
+    run = tmp_path / "run"
+    assert main(["train", "--preset", "tiny", "--data", str(built), "--out", str(run), "--max-steps", "2",
+                 "--quiet"]) == 0
+    (run / "notes.txt").write_text("mine")  # a user's file beside the run
+    remove_written(run)  # what --overwrite or a failed fresh run would remove
+    left = sorted(p.relative_to(run).as_posix() for p in run.rglob("*") if p.is_file())
+    assert [p for p in left if not p.startswith(".navdata/")] == ["notes.txt"]
 
 
 def test_a_mix_with_video_qa_rows_trains(built: Path, tmp_path: Path) -> None:

@@ -13,9 +13,14 @@ from typing import Any
 
 from navdata.cli.args import fail, int_within
 
+# What the trainer writes under RUN, logged as the tool's: a fresh run that fails before its first checkpoint removes
+# exactly these, and nothing a user put beside them
+RUN_FOLDERS = ("checkpoints", "features", "hf_cache", "tokenizer", "tokenizer.tmp")
+RUN_FILES = ("run.json", "run.json.tmp", "metrics.jsonl", "metrics.jsonl.tmp")
+
 
 def run_train(args: argparse.Namespace) -> int:
-    from navdata.fsutil import OutputRefused, claim_output
+    from navdata.fsutil import OutputRefused, claim_output, claim_path
     from trainers.config import PRESETS, load_config
     from trainers.data import read_manifest
     from trainers.train import train
@@ -39,7 +44,17 @@ def run_train(args: argparse.Namespace) -> int:
         if owned.record.get("command") != "train":
             return fail(f"navdata train: --out {args.out} holds a navdata {owned.record.get('command')} output, "
                         "not a training run")
-        figures = train(cfg, args.data, args.out, progress=not args.quiet)
+        run = Path(args.out)
+        for name in RUN_FOLDERS:
+            claim_path(run / name, tree_pattern=".*")
+        for name in RUN_FILES:
+            claim_path(run / name)
+        try:
+            figures = train(cfg, args.data, args.out, progress=not args.quiet)
+        except Exception:
+            if owned.fresh and not (run / "checkpoints" / "last").exists():
+                owned.discard()  # nothing to resume from: leave the folder as it was found
+            raise
     print("  " + "  ".join(f"{k}={v}" for k, v in figures.items()))
     print(f"  checkpoint  {Path(args.out) / 'checkpoints' / 'last'}")
     return 0
