@@ -272,12 +272,14 @@ def post_train(parent: Path, data: list[str], run: Path, spec: PostTrainSpec, pr
 
 
 def rl_figures(run: Path) -> dict[str, float]:
-    """The RL term's logged parts averaged over the round's post-training (metrics.jsonl); empty without it."""
+    """The RL term's logged parts averaged over the round's post-training (metrics.jsonl), with its rows and the
+    gap between the recorded behaviour log-probabilities and logp_old (rl.json); empty without the term."""
     path = run / "metrics.jsonl"
     lines = [json.loads(line) for line in path.read_text().splitlines()] if path.is_file() else []
     keys = sorted({k for line in lines for k in line if k.startswith("rl_") or k == "sft_loss"})
-    return {k: round(sum(line[k] for line in lines if k in line) / sum(k in line for line in lines), 5)
-            for k in keys}
+    return {**(_read_json(run / "rl.json") or {}),
+            **{k: round(sum(line[k] for line in lines if k in line) / sum(k in line for line in lines), 5)
+               for k in keys}}
 
 
 def run_loop(spec: LoopSpec, recipe: Any, out: Path, progress: bool = True) -> dict[str, Any]:
@@ -385,7 +387,7 @@ def report_html(report: dict[str, Any]) -> str:
     from navdata.audit.plots import lines
 
     rows = report["rounds"] + [{"round": len(report["rounds"]), "eval": report["final_eval"]["figures"],
-                                "collected": {"kept_episodes": "", "steps": "", "by_task": {}}}]
+                                "collected": {"kept_episodes": "", "steps": "", "by_task": {}}, "rl": None}]
     series: dict[str, list[float]] = {}
     for row in rows:
         for task, figures in row["eval"].items():
@@ -396,11 +398,13 @@ def report_html(report: dict[str, Any]) -> str:
     table = "".join(
         f"<tr><td>{row['round']}</td><td>{html.escape(json.dumps(row['eval'], sort_keys=True))}</td>"
         f"<td>{row['collected']['kept_episodes']}</td><td>{row['collected']['steps']}</td>"
-        f"<td>{html.escape(json.dumps(row['collected']['by_task'], sort_keys=True))}</td></tr>" for row in rows)
+        f"<td>{html.escape(json.dumps(row['collected']['by_task'], sort_keys=True))}</td>"
+        f"<td>{html.escape(json.dumps(row.get('rl'), sort_keys=True)) if row.get('rl') else ''}</td></tr>"
+        for row in rows)
     return ("<!doctype html><html><head><meta charset='utf-8'><meta http-equiv='Content-Security-Policy' "
             "content=\"default-src 'none'; style-src 'unsafe-inline'; img-src data:\">"
             f"<title>navdata loop {html.escape(report['name'])}</title><style>body{{font-family:sans-serif;"
             "margin:2em}}td{{border:1px solid #ccc;padding:4px;font-size:12px}}</style></head><body>"
             f"<h1>navdata loop: {html.escape(report['name'])} ({html.escape(report['mode'])})</h1>{chart}"
             "<table><tr><th>round</th><th>closed-loop figures at the round's start</th><th>kept episodes</th>"
-            f"<th>steps</th><th>collection</th></tr>{table}</table></body></html>")
+            f"<th>steps</th><th>collection</th><th>RL term (means)</th></tr>{table}</table></body></html>")

@@ -70,7 +70,7 @@ def test_a_round_collects_expert_corrected_shards_on_training_apartments(start, 
     assert manifest["source"]["kind"] == "given" and manifest["loop"]["round"] == 0
     assert manifest["loop"]["parent_checkpoint"] == str(checkpoint.resolve())
     assert all(seed < 900_000 for seed in manifest["loop"]["scene_seeds"])  # never an evaluation apartment
-    rows = datasets.load_dataset(str(collected), split="train")
+    rows = datasets.load_dataset(str(collected), split="train", cache_dir=str(tmp_path / "hf"))  # keyed by name
     assert set(rows["actor"]) <= {"policy", "expert"} and "expert" in set(rows["actor"])
     eval_scenes = {r["scene_id"] for r in json.loads((tmp_path / "out/round-00/eval.json").read_text())["episodes"]}
     assert eval_scenes and not eval_scenes & set(rows["scene_id"])

@@ -33,7 +33,8 @@ def test_collected_shards_carry_the_learners_rl_record_and_verify(rl_round) -> N
     collected = root / "out/round-00/collected"
     manifest = verify(collected, deep=True)
     assert manifest["loop"]["learner"]["sampled"] is True
-    rows = datasets.load_dataset(str(collected), split="train").to_pandas()
+    # a cache of its own: `datasets` keys local folders' caches by folder name, and every round's is `collected`
+    rows = datasets.load_dataset(str(collected), split="train", cache_dir=str(root / "hf")).to_pandas()
     policy, expert = rows[rows["actor"] == "policy"], rows[rows["actor"] == "expert"]
     assert len(policy) == report["rounds"][0]["rl"]["steps"] > 0 and len(expert) > 0
     assert policy["rl_log_prob"].notna().all() and policy["rl_return"].notna().all()
@@ -51,6 +52,11 @@ def test_post_training_logs_the_rl_parts_and_mixes_them_by_lambda(rl_round) -> N
     root, report = rl_round
     lines = [json.loads(x) for x in (root / "out/round-00/train/metrics.jsonl").read_text().splitlines()]
     assert [x["step"] for x in lines] == [3, 4]
+    # logp_old is the starting weights' on the published inputs: before the first update every ratio is 1
+    assert lines[0]["rl_ratio"] == pytest.approx(1.0, abs=1e-4) and lines[0]["rl_clip_frac"] == 0.0
+    rl = report["rounds"][0]["rl"]
+    assert rl["rl_rows"] == rl["steps"] and rl["rl_behaviour_gap"] >= 0.0
+    assert (root / "out/round-00/train/rl_reference.json").is_file()
     for x in lines:
         assert {"rl_loss", "rl_ratio", "rl_clip_frac", "rl_adv", "sft_loss"} <= x.keys()
         assert x["loss"] == pytest.approx((1 - LAMBDA) * x["sft_loss"] + LAMBDA * x["rl_loss"], abs=1e-4)

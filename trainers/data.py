@@ -153,7 +153,11 @@ class Source:
                  episodes: int = 0, seed: int = 0):
         self.index, self.path = index, Path(path)
         self.provenance = _provenance(self.path, read_manifest(self.path))
-        cache = None if cache_dir is None else str(cache_dir)
+        # `datasets` keys a local folder's cache by its name and the card's file patterns, not by its path or
+        # content: two builds both called `collected` would share one cache, so each content hash gets its own
+        key = (self.provenance["content_hash"] or "unhashed")[:16]
+        cache = None if cache_dir is None else str(Path(cache_dir) / key)
+        self.cache_dir = cache
         try:
             table = load_dataset(str(self.path), split=split, cache_dir=cache)
         except ValueError as error:  # e.g. no such split

@@ -7,12 +7,18 @@
   target text, the same history frames (dynamic FPS over the episode's steps).
 - Advantages, REINFORCE++-style: the discounted returns normalised over the whole rollout batch (the RL rows of the
   data given, i.e. one round's collection): A = (G - mean G) / std G; no critic.
-- PPO-clip: r = exp(logp_new - logp_behaviour), L = -mean(min(r A, clip(r, 1 - eps, 1 + eps) A)).
+- PPO-clip: r = exp(logp_new - logp_old), L = -mean(min(r A, clip(r, 1 - eps, 1 + eps) A)). logp_old is the
+  starting weights' (the behaviour policy's) log-probability of the driven trajectory on the published inputs,
+  computed once when the run starts and kept in the run folder (`rl_reference.json`), so a resumed run uses the same.
+  The behaviour log-probability recorded at collection (`rl_log_prob`) is not used as logp_old because the shards
+  hold JPEG frames: the compact model's mean moves about 0.1 m between the raw frame it drove on and its JPEG, a
+  log-ratio of about 50 at std 0.05 with no weight changed (every ratio clipped). The gap is logged beside the term.
 """
 
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 from collections.abc import Sequence
 from pathlib import Path
@@ -31,6 +37,7 @@ from trainers.model import loss_terms
 from trainers.policy import CheckpointPolicy
 
 RL_COLUMNS = ("rl_action", "rl_log_prob", "rl_return", "rl_memory", "rl_target_text")
+REFERENCE = "rl_reference.json"  # in the run folder: logp_old of every RL row
 MAX_LOG_RATIO = 20.0  # |logp_new - logp_old| is capped here so that exp() stays finite
 
 
@@ -103,14 +110,13 @@ class RLDataset(Dataset):
     dataset builds them, from the learner's view, plus the behaviour log-probability and the normalised advantage
     (over all these rows: the rollout batch)."""
 
-    def __init__(self, nav: Any, rl_sources: Sequence[int], cache_dir: str | Path | None = None):
+    def __init__(self, nav: Any, rl_sources: Sequence[int]):
         if not isinstance(nav, NavDataset):
             raise ValueError("rl.lam > 0 needs local shards (streaming: false)")
         views: list[Any] = [_LearnerView(s, None, np.arange(0)) for s in nav.sources]
         for i in rl_sources:
             source = nav.sources[i]
-            table = load_dataset(str(source.path), split="train", cache_dir=None if cache_dir is None else
-                                 str(cache_dir))
+            table = load_dataset(str(source.path), split="train", cache_dir=source.cache_dir)  # the rows of .meta
             missing = [c for c in RL_COLUMNS if c not in table.column_names]
             if missing:
                 raise ValueError(f"rl_data {source.path}: shards lack columns {', '.join(missing)} (not collected "
@@ -122,8 +128,33 @@ class RLDataset(Dataset):
         if not len(self.nav):
             raise ValueError("rl.lam > 0 but rl_data holds no rows with an RL record (rl_log_prob)")
         returns = np.array([views[s].rl["rl_return"].iloc[r] for s, r in self.nav.items], np.float64)
-        self.old_log_prob = np.array([views[s].rl["rl_log_prob"].iloc[r] for s, r in self.nav.items], np.float32)
+        self.behaviour_log_prob = np.array([views[s].rl["rl_log_prob"].iloc[r] for s, r in self.nav.items],
+                                           np.float32)
+        self.old_log_prob = self.behaviour_log_prob  # until `set_reference`
         self.advantage = normalised_advantages(returns)
+
+    def set_reference(self, path: Path, model: torch.nn.Module, max_std: float, batch_size: int, autocast: Any,
+                      write: bool) -> dict[str, float]:
+        """logp_old: the starting weights' log-probabilities of the driven trajectories, read from `path` or
+        computed now (before any step of the run) and, where `write`, saved there; returns the gap to the recorded
+        behaviour log-probabilities."""
+        if path.is_file():
+            self.old_log_prob = np.asarray(json.loads(path.read_text())["old_log_prob"], np.float32)
+        else:
+            values = []
+            with torch.no_grad(), autocast:
+                for start in range(0, len(self), batch_size):
+                    batch = rl_collate([self[i] for i in range(start, min(len(self), start + batch_size))])
+                    out = model(batch)
+                    values += trajectory_log_prob(out["mean"].float(), out["log_std"].float(),
+                                                  batch["trajectory"].to(out["mean"].device), max_std).tolist()
+            self.old_log_prob = np.asarray(values, np.float32)
+            if write:
+                tmp = path.with_name(path.name + ".tmp")
+                tmp.write_text(json.dumps({"old_log_prob": self.old_log_prob.tolist()}))
+                tmp.replace(path)
+        gap = np.abs(self.old_log_prob.astype(np.float64) - self.behaviour_log_prob)
+        return {"rl_rows": len(self), "rl_behaviour_gap": round(float(gap.mean()), 4)}
 
     def __len__(self) -> int:
         return len(self.nav)

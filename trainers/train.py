@@ -280,7 +280,11 @@ def train(cfg: TrainConfig, data: Sequence[str | Path], run: str | Path, progres
     if rl_data:
         from trainers import rl
 
-        rl_set = rl.RLDataset(prepared.dataset, rl.source_indices(data, rl_data), cache_dir=run / "hf_cache")
+        rl_set = rl.RLDataset(prepared.dataset, rl.source_indices(data, rl_data))
+        reference = rl_set.set_reference(run / rl.REFERENCE, model, cfg.rl.max_std, cfg.rl.batch_size or
+                                         cfg.batch_size, autocast, write=main)
+        if main:
+            _write_json(run / "rl.json", reference)
         rl_batches = iter(rl.make_rl_loader(cfg, rl_set, rank, world, step=state["step"]))
     figures: dict[str, Any] = {"step": state["step"]}
     sums: dict[str, float] = {}

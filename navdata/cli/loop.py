@@ -16,6 +16,8 @@ def run_loop_command(args: argparse.Namespace) -> int:
     report = run_loop(spec, recipe, Path(args.out).resolve(), progress=not args.quiet)
     for row in report["rounds"]:
         print(f"  round {row['round']}: {_figures(row['eval'])}  kept {row['collected']['kept_episodes']} episodes")
+        if row.get("rl"):
+            print("           RL term: " + "  ".join(f"{k}={v:g}" for k, v in row["rl"].items()))
     print(f"  final:   {_figures(report['final_eval']['figures'])}")
     print(f"  report   {Path(args.out) / 'report.html'}")
     return 0
