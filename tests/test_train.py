@@ -168,6 +168,9 @@ def test_bad_config_data_or_output_is_one_line_and_exit_2(built: Path, tmp_path:
     assert main(["train", "--preset", "tiny", "--data", str(built), "--out", str(foreign)]) == 2
     assert "not written by navdata" in _one_line_error(capsys)
     assert sorted(p.name for p in foreign.iterdir()) == ["notes.txt"]
+    assert main(["train", "--preset", "tiny", "--data", str(built), "--out", str(tmp_path / "r3"),
+                 "--set", "model.hidden_sise=8"]) == 2
+    assert "model.hidden_sise" in _one_line_error(capsys) and not (tmp_path / "r3").exists()
     assert main(["eval", "--policy", "checkpoint", "--task", "track", "--episodes", "1"]) == 2
     assert "--checkpoint" in _one_line_error(capsys)
 
@@ -175,7 +178,9 @@ def test_bad_config_data_or_output_is_one_line_and_exit_2(built: Path, tmp_path:
 def test_every_file_a_training_run_writes_is_logged_as_navdata_s(built: Path, tmp_path: Path) -> None:
     run = tmp_path / "run"
     assert main(["train", "--preset", "tiny", "--data", str(built), "--out", str(run), "--max-steps", "2",
-                 "--quiet"]) == 0
+                 "--set", "use_think=false", "--set", "history.max_frames=3", "--quiet"]) == 0
+    resolved = json.loads((run / "checkpoints/last/config.json").read_text())["train_config"]
+    assert resolved["use_think"] is False and resolved["history"]["max_frames"] == 3  # --set reached the run
     (run / "notes.txt").write_text("mine")  # a user's file beside the run
     remove_written(run)  # what --overwrite or a failed fresh run would remove
     left = sorted(p.relative_to(run).as_posix() for p in run.rglob("*") if p.is_file())

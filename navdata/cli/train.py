@@ -30,6 +30,8 @@ def run_train(args: argparse.Namespace) -> int:
     overrides: dict[str, Any] = {"max_steps": args.max_steps} if args.max_steps else {}
     if args.streaming:
         overrides["streaming"] = True
+    for key, value in args.set:
+        _nest(overrides, key, value)
     cfg = load_config(args.config, args.preset, overrides)  # a bad config: ValueError, one line, exit 2
     for d in args.data:  # before the output is claimed: bad data leaves nothing behind
         read_manifest(d)
@@ -60,6 +62,28 @@ def run_train(args: argparse.Namespace) -> int:
     return 0
 
 
+def _setting(text: str) -> tuple[str, Any]:
+    """`KEY=VALUE` of --set: a dotted config key and a YAML value."""
+    import yaml
+
+    key, sep, value = text.partition("=")
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE, e.g. use_memory=false")
+    try:
+        return key, yaml.safe_load(value)
+    except yaml.YAMLError:
+        raise argparse.ArgumentTypeError(f"{text!r}: the value is not valid YAML") from None
+
+
+def _nest(into: dict[str, Any], dotted: str, value: Any) -> None:
+    *parents, last = dotted.split(".")
+    for part in parents:
+        into = into.setdefault(part, {})
+        if not isinstance(into, dict):
+            raise ValueError(f"--set {dotted}: {part} is given both as a value and as a section")
+    into[last] = value
+
+
 def register(sub: Any) -> None:
     tr = sub.add_parser(
         "train", help="train a VLA on navdata build / mix outputs (rerun the same line to resume)",
@@ -76,6 +100,9 @@ def register(sub: Any) -> None:
     tr.add_argument("--streaming", action="store_true",
                     help="read --data as `datasets` streams (as `streaming: true` in the config; needs "
                     "model.cache_features: false)")
+    tr.add_argument("--set", type=_setting, action="append", default=[], metavar="KEY=VALUE",
+                    help="override one config key on top of CONFIG (repeatable; dotted for sections), e.g. "
+                    "--set use_memory=false, --set model.hidden_size=384")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
     tr.set_defaults(handler=run_train)
 
