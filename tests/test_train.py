@@ -15,10 +15,9 @@ import pytest
 import torch
 import yaml
 from safetensors.torch import load_file
-from test_build import tiny_recipe
+from train_fixtures import build_train_only, local_source, source_tokenizer
 from videoqa_fixtures import write_llava_source
 
-from navdata.build import build
 from navdata.cli import main
 from navdata.fsutil import remove_written
 from trainers.config import HistoryConfig, load_config
@@ -34,19 +33,17 @@ def navdata(*args: str) -> subprocess.CompletedProcess:
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("train") / "nav"
-    build(tiny_recipe(limit_episodes=8, splits={"train": 1.0, "val": 0.0, "test": 0.0}), out, progress=False)
-    return out
+    return build_train_only(tmp_path_factory, "train")
 
 
 @pytest.fixture(scope="module")
 def source(built: Path, tmp_path_factory: pytest.TempPathFactory) -> Source:
-    return Source(0, built, cache_dir=tmp_path_factory.mktemp("hf"))
+    return local_source(built, tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
 def tokenizer(source: Source):
-    return train_bpe(list(source.meta["instruction"]) + list(source.meta["target_text"]), 400)
+    return source_tokenizer(source)
 
 
 def tiny(**changes: object):

@@ -15,32 +15,28 @@ import pytest
 import torch
 import yaml
 from safetensors.torch import load_file
-from test_build import tiny_recipe
+from train_fixtures import build_train_only, local_source, source_tokenizer
 
-from navdata.build import build
 from navdata.cli import main
 from navdata.mix import mix, parse_mix
 from trainers.config import load_config
 from trainers.data import SampleSpec, Source, StreamDataset, StreamSource
-from trainers.tokenizer import train_bpe
 from trainers.train import train
 
 
 @pytest.fixture(scope="module")
 def built(tmp_path_factory: pytest.TempPathFactory) -> Path:
-    out = tmp_path_factory.mktemp("stream") / "nav"
-    build(tiny_recipe(limit_episodes=8, splits={"train": 1.0, "val": 0.0, "test": 0.0}), out, progress=False)
-    return out
+    return build_train_only(tmp_path_factory, "stream")
 
 
 @pytest.fixture(scope="module")
 def local(built: Path, tmp_path_factory: pytest.TempPathFactory) -> Source:
-    return Source(0, built, cache_dir=tmp_path_factory.mktemp("hf"))
+    return local_source(built, tmp_path_factory)
 
 
 @pytest.fixture(scope="module")
 def tokenizer(local: Source):
-    return train_bpe(list(local.meta["instruction"]) + list(local.meta["target_text"]), 400)
+    return source_tokenizer(local)
 
 
 def tiny(**changes: object):
