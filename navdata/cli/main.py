@@ -148,8 +148,9 @@ def build_parser() -> argparse.ArgumentParser:
     ev.add_argument("--resolution", type=_resolution, default=224, help="square frame size in pixels")
     ev.add_argument("--out", default=None, help="write per-episode records and aggregates to this JSON file")
     ev.add_argument("--max-steps", type=_positive, default=RolloutConfig.max_steps, metavar="N",
-                    help=f"step cap per episode, below the benchmark's own (default {RolloutConfig.max_steps}); "
-                    "a lower cap makes failing learners cheaper to evaluate and changes only episodes that reach it")
+                    help="goal tasks: step cap per episode, at most the benchmark's "
+                    f"(default {RolloutConfig.max_steps}; tracking keeps its own cap); a lower cap makes failing "
+                    "learners cheaper to evaluate and changes only episodes that reach it")
     ev.add_argument("--quiet", action="store_true", help="no progress bar")
     add_eval_flags(ev)
     _add_scene_flags(ev)

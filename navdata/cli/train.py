@@ -16,7 +16,7 @@ from navdata.cli.args import fail, int_within
 # What the trainer writes under RUN, logged as the tool's: a fresh run that fails before its first checkpoint removes
 # exactly these, and nothing a user put beside them
 RUN_FOLDERS = ("checkpoints", "features", "hf_cache", "tokenizer", "tokenizer.tmp")
-RUN_FILES = ("run.json", "run.json.tmp", "metrics.jsonl", "metrics.jsonl.tmp")
+RUN_FILES = ("run.json", "run.json.tmp", "metrics.jsonl")
 
 
 def run_train(args: argparse.Namespace) -> int:
