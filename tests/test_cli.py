@@ -48,6 +48,16 @@ def test_eval_writes_records_and_prints_a_table(tmp_path):
     assert record["aggregate"]["SR"] == sum(ep["success"] for ep in record["episodes"]) / 2
 
 
+def test_eval_max_steps_caps_goal_episodes_and_is_recorded(tmp_path):
+    out = tmp_path / "capped.json"
+    proc = navdata("eval", "--policy", "expert", "--task", "objectnav", "--episodes", "2", "--seed", "1",
+                   "--resolution", "64", "--max-steps", "2", "--quiet", "--out", str(out))
+    assert proc.returncode == 0, proc.stderr
+    record = json.loads(out.read_text())
+    assert record["max_steps"] == 2
+    assert all(ep["steps"] <= 2 and not ep["success"] for ep in record["episodes"])  # starts are >= 1 m away
+
+
 def test_help_explains_every_command():
     proc = navdata("--help")
     assert proc.returncode == 0
