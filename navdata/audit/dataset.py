@@ -1,9 +1,10 @@
 """Annotation-quality figures for a build, recomputed from its step shards, episode files and drop ledger.
 
 The step rows are never all in memory: `Rows` reads them one Parquet row group at a time (text and labels only, no
-images), and every figure is a pass over them with bounded accumulators, so a 2.9M-step build audits in the memory
-of a small one. What does grow with the build is small per item: one slotted record per annotation, one entry per
-episode and distinct n-gram hashes.
+images), and every figure is a pass over them with fixed-size accumulators (`navdata.audit.sketches`: exact while
+a build is small, a sketch with a stated error past that), so a 2.9M-step build audits in the memory of a small
+one. Episodes are found through a sorted index of 16 bytes an episode, the drop ledger is read in blocks, and the
+sampled steps are seeded reservoirs, not a list of every annotation.
 
 Nothing is copied from manifest.json except what only it knows (the recipe, the annotator identity): counts,
 ratios, drops, agreement and grounding are recomputed from the files, so the audit is an independent check of
@@ -16,19 +17,30 @@ import bisect
 import json
 import math
 import re
-import statistics
-from array import array
+import zlib
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
+import numpy as np
 import pyarrow as pa
 import pyarrow.parquet as pq
 
 from annotators.parse import parse_response
 from annotators.records import named_categories
+from navdata.audit.sketches import (
+    HLL_ERROR,
+    DistinctSample,
+    Distribution,
+    HeavyHitters,
+    HyperLogLog,
+    Reservoir,
+    hash64,
+    ngram_hashes,
+    token_hashes,
+)
 from navdata.audit.text import teaching_figures
 from navdata.manifest import LEDGER, MANIFEST
 from navdata.recipe import ScenesSpec
@@ -104,17 +116,86 @@ class Rows(Sequence[dict[str, Any]]):
             yield from self._group(k, columns)
 
 
+class Episodes:
+    """A build's episode rows by id, without holding them: a sorted index of the ids' 64-bit hashes (16 bytes an
+    episode) and the last row group read, so lookups in row order (episodes are stored in the order of their
+    steps) read each group once."""
+
+    def __init__(self, shards: Sequence[Path]) -> None:
+        self._shards = list(shards)
+        keys, where = [], []
+        self._starts: list[list[int]] = []  # per shard: the index of each row group's first row
+        for k, shard in enumerate(self._shards):
+            ids = _read_parquet(shard, EPISODE_COLUMNS, read=["episode_id"]).column("episode_id").to_pylist()
+            keys.append(np.fromiter((hash64(i) for i in ids), dtype=np.uint64, count=len(ids)))
+            where.append((np.uint64(k) << np.uint64(32)) | np.arange(len(ids), dtype=np.uint64))
+            meta = pq.ParquetFile(shard).metadata
+            self._starts.append(np.cumsum([0] + [meta.row_group(g).num_rows for g in range(meta.num_row_groups)])
+                                .tolist()[:-1])
+        order = np.argsort(np.concatenate(keys) if keys else np.empty(0, dtype=np.uint64), kind="stable")
+        self._keys = (np.concatenate(keys) if keys else np.empty(0, dtype=np.uint64))[order]
+        self._where = (np.concatenate(where) if where else np.empty(0, dtype=np.uint64))[order]
+        self._group: tuple[int, int, list[dict[str, Any]]] | None = None
+        self._last: dict[str, Any] | None = None
+
+    def __len__(self) -> int:
+        return len(self._keys)
+
+    def get(self, episode_id: str) -> dict[str, Any] | None:
+        """The episode's row (EPISODE_COLUMNS, and "_shard" and "_row"), or None when there is none."""
+        if self._last is not None and self._last["episode_id"] == episode_id:
+            return self._last
+        h = np.uint64(hash64(episode_id))
+        at = int(np.searchsorted(self._keys, h))
+        while at < len(self._keys) and self._keys[at] == h:  # a 64-bit collision is checked, not assumed away
+            where = int(self._where[at])
+            row = self._row(where >> 32, where & 0xFFFFFFFF)
+            if row["episode_id"] == episode_id:
+                self._last = row
+                return row
+            at += 1
+        return None
+
+    def __getitem__(self, episode_id: str) -> dict[str, Any]:
+        row = self.get(episode_id)
+        if row is None:
+            raise KeyError(episode_id)
+        return row
+
+    def __contains__(self, episode_id: object) -> bool:
+        return isinstance(episode_id, str) and self.get(episode_id) is not None
+
+    def _row(self, k: int, index: int) -> dict[str, Any]:
+        group = bisect.bisect_right(self._starts[k], index) - 1
+        if self._group is None or self._group[:2] != (k, group):
+            rows = pq.ParquetFile(self._shards[k]).read_row_group(group, columns=EPISODE_COLUMNS).to_pylist()
+            for j, row in enumerate(rows):
+                row["_shard"], row["_row"] = self._shards[k], self._starts[k][group] + j
+            self._group = (k, group, rows)
+        return self._group[2][index - self._starts[k][group]]
+
+    def stream(self, columns: list[str]) -> Iterator[dict[str, Any]]:
+        """Every episode row in file order, `columns` only, one row group at a time."""
+        for shard in self._shards:
+            parquet = pq.ParquetFile(shard)
+            for group in range(parquet.metadata.num_row_groups):
+                yield from parquet.read_row_group(group, columns=columns).to_pylist()
+
+
+LEDGER_BLOCK = 20_000  # drop entries held at once; a larger ledger is joined to the rows in several passes
+
+
 @dataclass
 class Dataset:
-    """A build read for auditing: step rows without images (streamed, in shard order), episodes, ledger,
-    manifest."""
+    """A build read for auditing: step rows without images (streamed, in shard order), episodes (looked up by
+    id), the drop ledger (read in blocks), manifest."""
 
     root: Path
     manifest: dict[str, Any]
     scenes: ScenesSpec  # how the apartments were generated, to rebuild them for maps
     rows: Rows
-    episodes: dict[str, dict[str, Any]]
-    drops: list[dict[str, Any]]
+    episodes: Episodes
+    ledger_entries: int
     has_visible: bool  # shards carry the per-step visible categories (builds before it cannot be grounded)
     _images: tuple[Path, pa.ChunkedArray] | None = field(default=None, repr=False)
 
@@ -134,6 +215,20 @@ class Dataset:
     def annotator(self) -> str:
         a = self.manifest.get("annotator", {})
         return f"{a.get('name', '?')}@{a.get('version', '?')}:{a.get('model', '?')}"
+
+    def drop_blocks(self) -> Iterator[dict[str, list[dict[str, Any]]]]:
+        """The ledger's entries by sample id, in blocks of about LEDGER_BLOCK entries (all of one sample's in the
+        same block, by a hash of its id), read again on every call; one empty block for an empty ledger."""
+        blocks = max(1, math.ceil(self.ledger_entries / LEDGER_BLOCK))
+        for block in range(blocks):
+            pending: dict[str, list[dict[str, Any]]] = {}
+            with (self.root / LEDGER).open() as f:
+                for line in f:
+                    entry = json.loads(line)
+                    sample = str(entry["sample_id"])
+                    if zlib.crc32(sample.encode()) % blocks == block:
+                        pending.setdefault(sample, []).append(entry)
+            yield pending
 
     def image_bytes(self, index: int) -> bytes:
         """JPEG bytes of row `index`'s frame, reading one shard's image column at a time."""
@@ -217,25 +312,21 @@ def read_build(path: str | Path) -> Dataset:
         raise AuditError(f"{root}: no step shards under {DATA_DIR}/")
     has_visible = all(VISIBLE_COLUMN in _columns(p) for p in step_files)
     columns = STEP_COLUMNS + ([VISIBLE_COLUMN] if has_visible else [])
-    stepped: set[str] = set()
-    for shard in step_files:  # one column of one shard at a time
-        stepped.update(_read_parquet(shard, columns, read=["episode_id"]).column("episode_id").to_pylist())
     rows = Rows(step_files, columns)
-    episodes: dict[str, dict[str, Any]] = {}
-    for shard in sorted((root / EPISODES_DIR).glob("*.parquet")):
-        for i, row in enumerate(_read_parquet(shard, EPISODE_COLUMNS).to_pylist()):
-            row["_shard"], row["_row"] = shard, i
-            episodes[row["episode_id"]] = row
-    unknown = sorted(stepped - set(episodes))
-    if unknown:
-        raise AuditError(f"{root}: episode {unknown[0]} has steps but no row in {EPISODES_DIR}/")
-    return Dataset(root, manifest, scenes, rows, episodes, _read_ledger(root / LEDGER), has_visible)
+    episodes = Episodes(sorted((root / EPISODES_DIR).glob("*.parquet")))
+    for shard in step_files:  # one column of one shard at a time
+        ids = _read_parquet(shard, columns, read=["episode_id"]).column("episode_id").unique().to_pylist()
+        unknown = sorted(i for i in ids if i not in episodes)
+        if unknown:
+            raise AuditError(f"{root}: episode {unknown[0]} has steps but no row in {EPISODES_DIR}/")
+    return Dataset(root, manifest, scenes, rows, episodes, _count_ledger(root / LEDGER), has_visible)
 
 
-def _read_ledger(path: Path) -> list[dict[str, Any]]:
+def _count_ledger(path: Path) -> int:
+    """Check every line of the drop ledger (one line for the user at the first bad one) and count them."""
     if not path.exists():
         raise AuditError(f"{path}: missing (every build writes a drop ledger)")
-    drops = []
+    number = 0
     with path.open() as f:
         for number, line in enumerate(f, 1):
             try:
@@ -244,8 +335,7 @@ def _read_ledger(path: Path) -> list[dict[str, Any]]:
                 raise AuditError(f"{path}:{number}: not a JSON line") from None
             if not isinstance(entry, dict) or not {"sample_id", "filter", "reason"} <= set(entry):
                 raise AuditError(f"{path}:{number}: not a drop record (needs sample_id, filter, reason)")
-            drops.append(entry)
-    return drops
+    return number
 
 
 # --- text measures ----------------------------------------------------------------------------------------------
@@ -256,12 +346,10 @@ def words(text: str) -> list[str]:
 
 def distinct_n(texts: Iterable[str], n: int) -> float:
     """Distinct-n (Li et al. 2016): distinct n-grams over all n-grams in the corpus; 0 for an empty corpus."""
-    grams: Counter[tuple[str, ...]] = Counter()
+    acc = _Texts()
     for text in texts:
-        tokens = words(text)
-        grams.update(tuple(tokens[i : i + n]) for i in range(len(tokens) - n + 1))
-    total = sum(grams.values())
-    return len(grams) / total if total else 0.0
+        acc.add(text)
+    return acc.diversity()[f"distinct_{n}"]
 
 
 def normalise(text: str) -> str:
@@ -269,32 +357,12 @@ def normalise(text: str) -> str:
     return " ".join(text.lower().split())
 
 
-def repetition(texts: Sequence[str], top: int = 5) -> dict[str, Any]:
+def repetition(texts: Iterable[str], top: int = 5) -> dict[str, Any]:
     """Share of texts whose normalised form occurs more than once (the same reasoning reused across steps)."""
-    counts = Counter(normalise(t) for t in texts)
-    first = {}
+    acc = _Texts()
     for text in texts:
-        first.setdefault(normalise(text), text)
-    repeated = sum(c for c in counts.values() if c > 1)
-    return {
-        "texts": len(texts),
-        "distinct": len(counts),
-        "repeated": repeated,
-        "rate": repeated / len(texts) if texts else 0.0,
-        "top": [[first[text], count] for text, count in counts.most_common(top) if count > 1],  # as first written
-    }
-
-
-def length_stats(values: Sequence[float]) -> dict[str, float]:
-    if not values:
-        return {"count": 0}
-    ordered = sorted(values)
-
-    def pct(p: float) -> float:
-        return float(ordered[min(len(ordered) - 1, max(0, math.ceil(p / 100 * len(ordered)) - 1))])
-
-    return {"count": len(values), "mean": statistics.fmean(values), "median": float(statistics.median(values)),
-            "p5": pct(5), "p95": pct(95), "min": float(ordered[0]), "max": float(ordered[-1])}
+        acc.add(text)
+    return acc.repetition(top)
 
 
 def _rate(part: int, whole: int) -> float | None:
@@ -324,191 +392,277 @@ class AnnotationView:
     detail: str = ""
     score: float | None = None  # the dropping filter's score
     raw: str = ""  # the annotator's raw response (dropped ones)
+    sample_id: str = ""
 
 
-def annotations(ds: Dataset, text: bool = True) -> list[AnnotationView]:
-    """Every annotation the build made, in row order: kept (think steps) and dropped (ledger), in one pass over the
-    rows. With `text=False` kept views carry no reasoning (an index of them that stays small at any size;
-    `Dataset.with_text` reads a view's text back)."""
-    pending: dict[str, list[dict[str, Any]]] = {}
-    for entry in ds.drops:
-        pending.setdefault(str(entry["sample_id"]), []).append(entry)
-    views = []
-    for i, row in enumerate(ds.rows.stream(["sample_id", "think", "cot", "summary"])):
-        entries = pending.pop(row["sample_id"], [])
-        if len(entries) + bool(row["think"]) > 1:
-            raise AuditError(f"{ds.root}: sample {row['sample_id']} is both kept and in the drop ledger")
-        if row["think"]:
-            parsed = parse_response(f"<think>{row['cot']}</think><summary>{row['summary']}</summary>")
-            views.append(AnnotationView(i, True, row["cot"] if text else "", row["summary"] if text else "",
-                                        parsed.decision))
-        for entry in entries:
-            raw = str(entry.get("response") or "")
-            parsed = parse_response(raw)
-            views.append(AnnotationView(i, False, parsed.think or "", parsed.summary or "", parsed.decision,
-                                        str(entry["filter"]), str(entry["reason"]), str(entry.get("detail") or ""),
-                                        entry.get("score"), raw))
-    if pending:
-        raise AuditError(f"{ds.root / LEDGER}: drop of sample {next(iter(pending))} that is in no shard")
-    return views
+ANNOTATION_COLUMNS = ["sample_id", "episode_id", "task", "think", "think_triggers", "cot", "summary",
+                      "expert_manoeuvre"]
 
 
-def ungrounded_objects(ds: Dataset, views: Sequence[AnnotationView]) -> Iterator[tuple[int, set[str], set[str]]]:
-    """Per annotated row, in row order: (row, objects named, those neither visible so far in the episode nor named
-    in the instruction, goal or memory), in one pass over the rows. Needs the shards' `visible` column."""
-    by_index: dict[int, list[AnnotationView]] = {}
-    for view in views:
-        by_index.setdefault(view.index, []).append(view)
+def annotated_rows(ds: Dataset, columns: Sequence[str] = ()) -> Iterator[tuple[dict[str, Any], list[AnnotationView]]]:
+    """Every row (ANNOTATION_COLUMNS and `columns`) with the annotations made at it: kept (a think step, once)
+    and dropped (ledger). One pass over the rows per ledger block (one for most builds), so rows come in order
+    within a pass; kept views carry their text, which `Dataset.with_text` reads back once it is stripped."""
+    read = list(dict.fromkeys([*ANNOTATION_COLUMNS, *columns]))
+    for block, pending in enumerate(ds.drop_blocks()):
+        for i, row in enumerate(ds.rows.stream(read)):
+            entries = pending.pop(row["sample_id"], [])
+            if len(entries) + bool(row["think"]) > 1:
+                raise AuditError(f"{ds.root}: sample {row['sample_id']} is both kept and in the drop ledger")
+            views = []
+            if row["think"] and block == 0:
+                parsed = parse_response(f"<think>{row['cot']}</think><summary>{row['summary']}</summary>")
+                views.append(AnnotationView(i, True, row["cot"], row["summary"], parsed.decision,
+                                            sample_id=row["sample_id"]))
+            for entry in entries:
+                raw = str(entry.get("response") or "")
+                parsed = parse_response(raw)
+                views.append(AnnotationView(i, False, parsed.think or "", parsed.summary or "", parsed.decision,
+                                            str(entry["filter"]), str(entry["reason"]),
+                                            str(entry.get("detail") or ""), entry.get("score"), raw,
+                                            row["sample_id"]))
+            yield row, views
+        if pending:
+            raise AuditError(f"{ds.root / LEDGER}: drop of sample {next(iter(pending))} that is in no shard")
+
+
+def annotations(ds: Dataset) -> Iterator[AnnotationView]:
+    """Every annotation the build made, kept views without their text (`Dataset.with_text` reads it back)."""
+    for _, views in annotated_rows(ds):
+        for view in views:
+            yield replace(view, think="", summary="") if view.kept else view
+
+
+class _Grounding:
+    """Objects named that were neither visible so far in the episode nor named in the instruction, goal or
+    memory (needs the shards' `visible` column)."""
+
+    def __init__(self) -> None:
+        self.annotations = self.mentions = self.bad = self.with_bad = 0
+        self.categories: Counter[str] = Counter()
+
+    def add(self, named: set[str], ungrounded: set[str]) -> None:
+        self.annotations += 1
+        self.mentions += len(named)
+        self.bad += len(ungrounded)
+        self.with_bad += bool(ungrounded)
+        self.categories.update(ungrounded)
+
+    def figures(self) -> dict[str, Any]:
+        return {"annotations": self.annotations, "objects_named": self.mentions, "ungrounded": self.bad,
+                "object_rate": _rate(self.bad, self.mentions), "annotations_with_ungrounded": self.with_bad,
+                "annotation_rate": _rate(self.with_bad, self.annotations),
+                "categories": dict(self.categories.most_common())}
+
+
+class _Agreement:
+    """The reasoning's decision against the expert's next manoeuvre."""
+
+    def __init__(self) -> None:
+        self.annotations = self.agree = self.missing = 0
+
+    def add(self, view: AnnotationView, expert: str) -> None:
+        self.annotations += 1
+        self.agree += view.decision == expert
+        self.missing += view.decision is None
+
+    def figures(self) -> dict[str, Any]:
+        return {"annotations": self.annotations, "agree": self.agree, "decision_missing": self.missing,
+                "rate": _rate(self.agree, self.annotations)}
+
+
+SAMPLE_POOL = 64  # kept annotations held per (task, first trigger) for the report's samples
+
+
+def stratum(row: dict[str, Any]) -> tuple[str, str]:
+    """The (task, first trigger) a sampled step is drawn within."""
+    return row["task"], (row["think_triggers"] or ["-"])[0]
+
+
+def _annotation_figures(ds: Dataset) -> tuple[dict[str, Any], dict[tuple[str, str], Reservoir],
+                                               list[AnnotationView]]:
+    """Drops, agreement and grounding from one pass per ledger block, with a seeded reservoir of kept views per
+    stratum and the first dropped view per (filter, reason)."""
+    agreement = {"all": _Agreement(), "kept": _Agreement()}
+    grounding = {"all": _Grounding(), "kept": _Grounding()}
+    drops: Counter[tuple[str, str]] = Counter()
+    pools: dict[tuple[str, str], Reservoir] = {}
+    examples: dict[tuple[str, str], AnnotationView] = {}
+    selected = 0
     seen: set[str] = set()
     episode = None
-    columns = ["episode_id", "instruction", "memory", "cot", "summary", VISIBLE_COLUMN]
-    for i, row in enumerate(ds.rows.stream(columns)):
-        if row["episode_id"] != episode:
-            seen, episode = set(), row["episode_id"]
-        seen.update(row[VISIBLE_COLUMN] or ())
-        for view in by_index.get(i, ()):
-            goal = ds.episodes[row["episode_id"]]
-            told = named_categories(" ".join((row["instruction"], goal["goal_description"] or "",
-                                              goal["goal_category"] or "", row["memory"])))
-            think, summary = (row["cot"], row["summary"]) if view.kept else (view.think, view.summary)
-            named = named_categories(f"{think} {summary}")
-            yield i, named, named - seen - told
-
-
-def _grounding(named: Iterable[tuple[set[str], set[str]]]) -> dict[str, Any]:
-    mentions = bad = annotations_seen = with_bad = 0
-    categories: Counter[str] = Counter()
-    for n, u in named:
-        annotations_seen += 1
-        mentions += len(n)
-        bad += len(u)
-        with_bad += bool(u)
-        categories.update(u)
-    return {"annotations": annotations_seen, "objects_named": mentions, "ungrounded": bad,
-            "object_rate": _rate(bad, mentions), "annotations_with_ungrounded": with_bad,
-            "annotation_rate": _rate(with_bad, annotations_seen), "categories": dict(categories.most_common())}
-
-
-def _agreement(views: Sequence[AnnotationView], rows: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    agree = sum(a.decision == rows[a.index]["expert_manoeuvre"] for a in views)
-    missing = sum(a.decision is None for a in views)
-    return {"annotations": len(views), "agree": agree, "decision_missing": missing,
-            "rate": _rate(agree, len(views))}
+    extra = ["instruction", "memory", VISIBLE_COLUMN] if ds.has_visible else []
+    for row, views in annotated_rows(ds, extra):
+        if ds.has_visible:
+            if row["episode_id"] != episode:
+                seen, episode = set(), row["episode_id"]
+            seen.update(row[VISIBLE_COLUMN] or ())
+        for view in views:
+            selected += 1
+            which = ("all", "kept") if view.kept else ("all",)
+            for name in which:
+                agreement[name].add(view, row["expert_manoeuvre"])
+            if view.kept:
+                pools.setdefault(stratum(row), Reservoir(SAMPLE_POOL)).add(
+                    view.sample_id, replace(view, think="", summary=""))
+            else:
+                drops[view.filter, view.reason] += 1
+                examples.setdefault((view.filter, view.reason), view)
+            if ds.has_visible:
+                goal = ds.episodes[row["episode_id"]]
+                told = named_categories(" ".join((row["instruction"], goal["goal_description"] or "",
+                                                  goal["goal_category"] or "", row["memory"])))
+                named = named_categories(f"{view.think} {view.summary}")
+                for name in which:
+                    grounding[name].add(named, named - seen - told)
+    dropped = sum(drops.values())
+    by_filter: Counter[str] = Counter()
+    for (f, _), n in drops.items():
+        by_filter[f] += n
+    figures = {
+        "drops": {"annotations": selected, "dropped": dropped, "rate": _rate(dropped, selected),
+                  "by_filter": dict(by_filter.most_common()),
+                  "by_reason": [{"filter": f, "reason": r, "count": n} for (f, r), n in drops.most_common()],
+                  "reasons": Counter(r for (_, r) in drops.elements())},
+        "agreement": {k: v.figures() for k, v in agreement.items()},
+        "grounding": {k: v.figures() for k, v in grounding.items()} if ds.has_visible else None,
+    }
+    return figures, pools, list(examples.values())
 
 
 # --- the figures ------------------------------------------------------------------------------------------------
 @dataclass
 class Audit:
-    """A dataset's figures (plain JSON-able data) and the per-annotation values the histograms are drawn from."""
+    """A dataset's figures (plain JSON-able data), the length distributions the histograms are drawn from, and
+    the seeded pools of kept annotations (without their text) the report samples from."""
 
     dataset: Dataset
     figures: dict[str, Any]
-    values: dict[str, Sequence[float]]
-    views: list[AnnotationView]  # kept ones without their text: `Dataset.with_text` reads it
+    values: dict[str, Distribution]
+    pools: dict[tuple[str, str], list[AnnotationView]]  # per (task, first trigger), in row order
+    drop_examples: list[AnnotationView]  # the first dropped annotation per (filter, reason)
 
 
 class _Counts:
-    """Steps, think steps and episodes per key (task, split, ...), from one pass over the rows."""
+    """Steps, think steps and episodes per key (task, split, ...), from one pass over the rows (an episode's rows
+    are together, so an episode is counted where its first row is)."""
 
     def __init__(self) -> None:
         self.steps: Counter[str] = Counter()
         self.think: Counter[str] = Counter()
-        self.episodes: dict[str, set[str]] = {}
+        self.episodes: Counter[str] = Counter()
 
-    def add(self, key: str, row: dict[str, Any]) -> None:
+    def add(self, key: str, row: dict[str, Any], first: bool) -> None:
         self.steps[key] += 1
         self.think[key] += bool(row["think"])
-        self.episodes.setdefault(key, set()).add(row["episode_id"])
+        self.episodes[key] += first
 
     def table(self) -> dict[str, dict[str, Any]]:
-        return {k: {"episodes": len(self.episodes[k]), "steps": self.steps[k], "think_steps": self.think[k],
+        return {k: {"episodes": self.episodes[k], "steps": self.steps[k], "think_steps": self.think[k],
                     "think_ratio": self.think[k] / self.steps[k]} for k in sorted(self.steps)}
 
 
+REUSE_CAPACITY = 1024  # texts whose wording is held for the "most reused" list
+
+
 class _Texts:
-    """Distinct-n and reuse of a stream of texts, keeping n-gram and text hashes (not the texts): exact but for
-    a 64-bit hash collision, and small at any corpus size."""
+    """Distinct-n and reuse of a stream of texts in fixed memory: n-gram hashes into HyperLogLogs (exact up to
+    their sparse limit), text hashes into a bottom-k sample (exact up to k distinct texts) and heavy hitters with
+    the first wording of each held one."""
 
     def __init__(self) -> None:
-        self.grams: dict[int, set[int]] = {n: set() for n in NGRAM_ORDERS}
+        self.grams = {n: HyperLogLog() for n in NGRAM_ORDERS}
         self.totals: Counter[int] = Counter()
-        self.count: Counter[int] = Counter()
-        self.first: dict[int, str] = {}  # the wording of each text seen twice (for the "most reused" list)
+        self.reuse = DistinctSample()
+        self.top = HeavyHitters(REUSE_CAPACITY)
+        self.first: dict[int, str] = {}  # the wording of each text the heavy hitters hold, as first seen
         self.texts = self.tokens = 0
 
     def add(self, text: str) -> None:
         tokens = words(text)
         self.texts += 1
         self.tokens += len(tokens)
+        hashes = token_hashes(tokens)
         for n in NGRAM_ORDERS:
-            self.grams[n].update(hash(tuple(tokens[i : i + n])) for i in range(len(tokens) - n + 1))
+            self.grams[n].add(ngram_hashes(hashes, n))
             self.totals[n] += max(0, len(tokens) - n + 1)
-        key = hash(normalise(text))
-        self.count[key] += 1
-        if self.count[key] == 2:  # texts are not kept, only the wording of one that comes back
-            self.first[key] = text
+        key = hash64(normalise(text))
+        self.reuse.add(key)
+        self.top.add(key)
+        self.first.setdefault(key, text)
+        if len(self.first) > 2 * self.top.capacity + 1:  # the heavy hitters cut their tail: so does this
+            self.first = {k: v for k, v in self.first.items() if k in self.top.counts}
 
     def diversity(self) -> dict[str, Any]:
-        return {"texts": self.texts, "tokens": self.tokens,
-                **{f"distinct_{n}": len(self.grams[n]) / self.totals[n] if self.totals[n] else 0.0
+        exact = all(g.exact for g in self.grams.values())
+        return {"texts": self.texts, "tokens": self.tokens, "exact": exact,
+                **({} if exact else {"relative_error": HLL_ERROR}),
+                **{f"distinct_{n}": self.grams[n].count() / self.totals[n] if self.totals[n] else 0.0
                    for n in NGRAM_ORDERS}}
 
     def repetition(self, top: int = 5) -> dict[str, Any]:
-        """As `repetition` of the same texts."""
-        repeated = sum(c for c in self.count.values() if c > 1)
-        return {"texts": self.texts, "distinct": len(self.count), "repeated": repeated,
-                "rate": repeated / self.texts if self.texts else 0.0,
-                "top": [[self.first[key], c] for key, c in self.count.most_common(top) if c > 1]}
+        repeated = self.texts - self.reuse.singletons()
+        return {"texts": self.texts, "distinct": self.reuse.distinct(), "repeated": repeated,
+                "rate": repeated / self.texts if self.texts else 0.0, "exact": self.reuse.exact,
+                "top": [[self.first[key], c] for key, c in self.top.most_common(top) if c > 1]}
 
 
 def audit(ds: Dataset) -> Audit:
     """Every figure of a build, from a few passes over its rows (none holds more than a row group)."""
     rows, episodes = ds.rows, ds.episodes
-    views = annotations(ds, text=False)
-    kept = [a for a in views if a.kept]
-    dropped = [a for a in views if not a.kept]
+    annotated, pools, examples = _annotation_figures(ds)
     tables = {name: _Counts() for name in ("tasks", "splits", "task_splits", "goal_categories")}
-    split_scenes: dict[str, set[str]] = {}
+    split_scenes: dict[str, HyperLogLog] = {}
     shard_reasons: Counter[str] = Counter()
     triggers: Counter[str] = Counter()
-    episode_steps: Counter[str] = Counter()
-    episode_think: Counter[str] = Counter()
-    scenes: set[str] = set()
+    episode_ratio = Distribution(0.001)
+    scenes = HyperLogLog()
     cot, summary = _Texts(), _Texts()
-    values = {name: array("d") for name in ("cot_chars", "cot_words", "summary_chars")}  # 8 bytes per annotation
-    steps = think_steps = 0
+    values = {name: Distribution(1.0) for name in ("cot_chars", "cot_words", "summary_chars")}
+    steps = think_steps = episode_count = 0
+    episode, episode_steps, episode_think = None, 0, 0
     columns = ["episode_id", "task", "task_split", "split", "scene_id", "think", "think_triggers", "cot", "summary",
                "cot_dropped_reason"]
     for row in rows.stream(columns):
+        first = row["episode_id"] != episode
+        if first:
+            if episode is not None:
+                episode_ratio.add(episode_think / episode_steps)
+            episode, episode_steps, episode_think = row["episode_id"], 0, 0
+            episode_count += 1
         steps += 1
+        episode_steps += 1
+        episode_think += bool(row["think"])
         think_steps += bool(row["think"])
-        tables["tasks"].add(row["task"], row)
-        tables["splits"].add(row["split"], row)
-        tables["task_splits"].add(row["task"] + (f"/{row['task_split']}" if row["task_split"] else ""), row)
-        tables["goal_categories"].add(episodes[row["episode_id"]]["goal_category"] or "(none)", row)
-        split_scenes.setdefault(row["split"], set()).add(row["scene_id"])
-        scenes.add(row["scene_id"])
-        episode_steps[row["episode_id"]] += 1
-        episode_think[row["episode_id"]] += bool(row["think"])
+        tables["tasks"].add(row["task"], row, first)
+        tables["splits"].add(row["split"], row, first)
+        tables["task_splits"].add(row["task"] + (f"/{row['task_split']}" if row["task_split"] else ""), row, first)
+        tables["goal_categories"].add(episodes[row["episode_id"]]["goal_category"] or "(none)", row, first)
+        scene = [hash64(row["scene_id"])]
+        split_scenes.setdefault(row["split"], HyperLogLog()).add(scene)
+        scenes.add(scene)
         if row["cot_dropped_reason"]:
             shard_reasons[row["cot_dropped_reason"]] += 1
         if row["think"]:
             triggers.update(row["think_triggers"])
             cot.add(row["cot"])
             summary.add(row["summary"])
-            values["cot_chars"].append(float(len(row["cot"])))
-            values["cot_words"].append(float(len(words(row["cot"]))))
-            values["summary_chars"].append(float(len(row["summary"])))
+            values["cot_chars"].add(len(row["cot"]))
+            values["cot_words"].add(len(words(row["cot"])))
+            values["summary_chars"].add(len(row["summary"]))
+    if episode is not None:
+        episode_ratio.add(episode_think / episode_steps)
     counts = {name: table.table() for name, table in tables.items()}
     for split, entry in counts["splits"].items():
-        entry["scenes"] = len(split_scenes[split])
-    drop_rows = Counter((a.filter, a.reason) for a in dropped)
-    selected = len(views)
+        entry["scenes"] = split_scenes[split].count()
+    drops = annotated["drops"]
+    selected = drops["annotations"]
+    drops["shards_agree"] = shard_reasons == drops.pop("reasons")
     figures: dict[str, Any] = {
         "dataset": {
             "name": ds.name, "path": str(ds.root), "annotator": ds.annotator,
             "content_hash": ds.manifest.get("content_hash", ""), "recipe_hash": ds.manifest.get("recipe_hash", ""),
-            "steps": steps, "episodes": len(episode_steps), "scenes": len(scenes),
+            "steps": steps, "episodes": episode_count, "scenes": scenes.count(),
             "filters": ds.filters,
         },
         "counts": counts,
@@ -518,27 +672,22 @@ def audit(ds: Dataset) -> Audit:
             "target_ratio": ds.target_ratio,
             "triggers": dict(triggers.most_common()),
             # adaptive selection: how much an episode thinks follows its decisions, so this must spread
-            "episode_ratio": length_stats([episode_think[e] / episode_steps[e] for e in sorted(episode_steps)]),
+            "episode_ratio": episode_ratio.stats(),
         },
-        "drops": {
-            "annotations": selected, "dropped": len(dropped), "rate": _rate(len(dropped), selected),
-            "by_filter": dict(Counter(a.filter for a in dropped).most_common()),
-            "by_reason": [{"filter": f, "reason": r, "count": n} for (f, r), n in drop_rows.most_common()],
-            "shards_agree": shard_reasons == Counter(a.reason for a in dropped),
-        },
-        "agreement": {"all": _agreement(views, rows), "kept": _agreement(kept, rows)},
+        "drops": drops,
+        "agreement": annotated["agreement"],
     }
-    figures["lengths"] = {k: length_stats(v) for k, v in values.items()}
+    figures["lengths"] = {k: v.stats() for k, v in values.items()}
     figures["diversity"] = {"cot": cot.diversity(), "summary": summary.diversity()}
     figures["repetition"] = {"cot": cot.repetition(), "summary": summary.repetition()}
     figures["teaching"] = teaching_figures(_KeptTexts(rows), rows, ds.annotator)
     figures["teaching"]["stop_distance"] = stop_distances(ds)
-    if ds.has_visible:
-        figures["grounding"] = {name: _grounding((n, u) for _, n, u in ungrounded_objects(ds, which))
-                                for name, which in (("kept", kept), ("all", views))}
-    else:
-        figures["grounding"] = None
-    return Audit(ds, figures, values, views)
+    figures["grounding"] = annotated["grounding"]
+    return Audit(ds, figures, values, {k: sorted(p.items(), key=lambda v: v.index) for k, p in pools.items()},
+                 examples)
+
+
+STOP_BIN_M = 0.01  # past 4,096 distinct stop distances, quantiles are to within half of this
 
 
 def stop_distances(ds: Dataset) -> dict[str, Any]:
@@ -549,7 +698,7 @@ def stop_distances(ds: Dataset) -> dict[str, Any]:
     from navdata.audit.plots import layout_of
     from sim.planning import VIEW_RADIUS
 
-    distances, tasks = array("d"), Counter()
+    distances, tasks, far = Distribution(STOP_BIN_M), Counter(), 0
     for row in ds.rows.stream(["episode_id", "task", "stop", "pose"]):
         episode = ds.episodes[row["episode_id"]]
         if not row["stop"] or row["task"] == "track" or not episode["goal_category"]:
@@ -559,13 +708,14 @@ def stop_distances(ds: Dataset) -> dict[str, Any]:
         near = min((math.hypot(max(i.footprint.x0 - x, 0.0, x - i.footprint.x1),
                                max(i.footprint.y0 - y, 0.0, y - i.footprint.y1))
                     for i in layout.instances if i.category == episode["goal_category"]), default=math.inf)
-        distances.append(near)
+        distances.add(near)
+        far += near > VIEW_RADIUS
         tasks[row["task"]] += 1
-    far = [d for d in distances if d > VIEW_RADIUS]
-    stats = length_stats(distances)
-    return {"stops": len(distances), "by_task": dict(sorted(tasks.items())), "view_radius_m": VIEW_RADIUS,
+    stats = distances.stats()
+    return {"stops": distances.n, "by_task": dict(sorted(tasks.items())), "view_radius_m": VIEW_RADIUS,
             "median_m": stats.get("median"), "p95_m": stats.get("p95"), "max_m": stats.get("max"),
-            "beyond_view_radius": len(far), "share_within": _rate(len(distances) - len(far), len(distances))}
+            "resolution_m": stats.get("resolution"),
+            "beyond_view_radius": far, "share_within": _rate(distances.n - far, distances.n)}
 
 
 class _KeptTexts:

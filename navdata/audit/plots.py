@@ -19,6 +19,7 @@ matplotlib.use("Agg")  # headless; set before pyplot loads
 import matplotlib.pyplot as plt  # noqa: E402
 import numpy as np  # noqa: E402
 
+from navdata.audit.sketches import Distribution  # noqa: E402
 from navdata.recipe import ScenesSpec  # noqa: E402
 
 COLOURS = ("#2563eb", "#ea580c")  # dataset A, dataset B
@@ -39,24 +40,27 @@ def _svg(fig: plt.Figure) -> str:
     return data_uri("image/svg+xml", buffer.getvalue().encode())
 
 
-def histograms(series: Sequence[Sequence[float]], xlabel: str) -> list[str | None]:
-    """One histogram per dataset on the same bins and y range, with the median marked; None for no values."""
-    pooled = [v for values in series for v in values]
-    if not pooled:
+def histograms(series: Sequence[Distribution], xlabel: str) -> list[str | None]:
+    """One histogram per dataset on the same bins and y range, with the median marked; None for no values. Drawn
+    from each distribution's (value, count) pairs, so no per-annotation list is needed."""
+    drawn = [[np.array(v, dtype=np.float64) for v in zip(*d.items(), strict=True)] if d.n else None for d in series]
+    present = [d for d in series if d.n]
+    if not present:
         return [None for _ in series]
-    bins = int(np.clip(2 * math.sqrt(len(pooled)), 8, 40))
-    lo, hi = min(pooled), max(pooled)
+    bins = int(np.clip(2 * math.sqrt(sum(d.n for d in present)), 8, 40))
+    lo, hi = min(d.lo for d in present), max(d.hi for d in present)
     edges = np.linspace(lo, hi if hi > lo else lo + 1, bins + 1)
-    peak = max(np.histogram(values, edges)[0].max() if len(values) else 0 for values in series)
+    peak = max(np.histogram(pair[0], edges, weights=pair[1])[0].max() for pair in drawn if pair is not None)
     out: list[str | None] = []
     with plt.rc_context(_STYLE):
-        for k, values in enumerate(series):
-            if not values:
+        for k, (d, pair) in enumerate(zip(series, drawn, strict=True)):
+            if pair is None:
                 out.append(None)
                 continue
             fig, ax = plt.subplots(figsize=(5.2, 2.4))
-            ax.hist(values, edges, color=COLOURS[k % 2], alpha=0.85, edgecolor="white", linewidth=0.5)
-            median = float(np.median(values))
+            ax.hist(pair[0], edges, weights=pair[1], color=COLOURS[k % 2], alpha=0.85, edgecolor="white",
+                    linewidth=0.5)
+            median = float(d.stats()["median"])
             ax.axvline(median, color="#111827", linewidth=1.2, linestyle="--")
             ax.text(median, peak * 1.08, f" median {median:.0f}", fontsize=8, va="top", color="#111827")
             ax.set_ylim(0, peak * 1.12)

@@ -10,12 +10,14 @@ from __future__ import annotations
 import json
 import random
 from collections import Counter
+from collections.abc import Iterable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from navdata.audit.dataset import AnnotationView, AuditError, Dataset, annotations
 from navdata.audit.plots import data_uri
+from navdata.audit.sketches import Reservoir
 from navdata.fsutil import parse_json, read_text_capped, write_text_atomic
 
 MAX_RATINGS_BYTES = 256 << 20  # a rater's file: a few kilobytes per rated sample
@@ -24,19 +26,18 @@ VERDICTS = ("good", "bad")
 FILTER_DECISIONS = ("kept", "dropped")
 
 
-def pick_for_rating(views: list[AnnotationView], n: int, seed: int) -> list[AnnotationView]:
+def pick_for_rating(views: Iterable[AnnotationView], n: int, seed: int) -> list[AnnotationView]:
     """Up to `n` annotations, half of them dropped ones where there are enough, in a seeded random order:
-    a sample of kept ones alone could not show whether the filters drop good annotations."""
-    rng = random.Random(seed)
-    dropped = [a for a in views if not a.kept]
-    kept = [a for a in views if a.kept]
+    a sample of kept ones alone could not show whether the filters drop good annotations. Seeded reservoirs of
+    `n` kept and `n` dropped ones, so the stream is never held."""
+    pools = {kept: Reservoir(n, seed=f"rate:{seed}") for kept in (True, False)}
+    for view in views:
+        pools[view.kept].add(view.sample_id, view)
+    kept, dropped = pools[True].items(), pools[False].items()
     take_dropped = min(len(dropped), n // 2)
-    chosen = rng.sample(dropped, take_dropped)
-    chosen += rng.sample(kept, min(len(kept), n - take_dropped))
-    if len(chosen) < n:  # few kept ones: fill with more dropped ones
-        rest = [a for a in dropped if a not in chosen]
-        chosen += rng.sample(rest, min(len(rest), n - len(chosen)))
-    rng.shuffle(chosen)
+    chosen = dropped[:take_dropped] + kept[: n - take_dropped]
+    chosen += dropped[take_dropped : take_dropped + n - len(chosen)]  # few kept ones: more dropped ones
+    random.Random(seed).shuffle(chosen)
     return chosen
 
 
@@ -67,7 +68,7 @@ def rater_line(ds: Dataset, view: AnnotationView, frames: int) -> dict[str, Any]
 
 def export_sample(ds: Dataset, n: int, seed: int, out: Path, frames: int) -> int:
     """Write `n` blind rater lines to `out` (atomically); returns how many were written."""
-    chosen = pick_for_rating(annotations(ds, text=False), n, seed)
+    chosen = pick_for_rating(annotations(ds), n, seed)
     if not chosen:
         raise AuditError(f"{ds.root}: no annotations to rate")
     lines = [json.dumps(rater_line(ds, view, frames), ensure_ascii=False) + "\n" for view in chosen]
@@ -88,14 +89,14 @@ class Rating:
 def read_ratings(path: Path, ds: Dataset) -> tuple[list[Rating], int]:
     """The rated lines of a ratings file for `ds` and the count of lines left unrated; AuditError naming the
     first bad line."""
-    views = {ds.rows[a.index]["sample_id"]: a for a in annotations(ds, text=False)}
     try:
         text = read_text_capped(path, MAX_RATINGS_BYTES)
     except FileNotFoundError:
         raise AuditError(f"{path}: ratings file not found") from None
     except (OSError, ValueError) as error:  # UnicodeDecodeError and an oversized file are ValueErrors
         raise AuditError(f"{path}: cannot read ratings ({error})") from None
-    latest: dict[tuple[str, str], Rating] = {}  # a sample rated again by the same rater: the later line counts
+    latest: dict[tuple[str, str], tuple[str, str]] = {}  # (sample, rater): verdict; a later line counts
+    where_of: dict[str, str] = {}  # the first line naming each sample, for the error naming it
     unrated = 0
     for number, line in enumerate(text.splitlines(), 1):
         if not line.strip():
@@ -113,16 +114,17 @@ def read_ratings(path: Path, ds: Dataset) -> tuple[list[Rating], int]:
             continue
         if verdict not in VERDICTS:
             raise AuditError(f"{where}: verdict must be one of {', '.join(VERDICTS)} or null, got {verdict!r}")
-        view = views.get(entry["sample_id"])
-        if view is None:
-            raise AuditError(f"{where}: sample {entry['sample_id']} is not an annotation of {ds.root}")
         rater = str(entry.get("rater") or "anonymous")
-        latest[(entry["sample_id"], rater)] = Rating(entry["sample_id"], verdict, rater,
-                                                     "kept" if view.kept else "dropped", view.filter, view.reason)
-    ratings = list(latest.values())
-    if not ratings:
+        latest[(entry["sample_id"], rater)] = (verdict, rater)
+        where_of.setdefault(entry["sample_id"], where)
+    if not latest:
         raise AuditError(f"{path}: no rated lines (set verdict to {' or '.join(VERDICTS)})")
-    return ratings, unrated
+    views = {v.sample_id: v for v in annotations(ds) if v.sample_id in where_of}  # one pass, rated ones only
+    for sample, where in where_of.items():
+        if sample not in views:
+            raise AuditError(f"{where}: sample {sample} is not an annotation of {ds.root}")
+    return [Rating(sample, verdict, rater, "kept" if views[sample].kept else "dropped", views[sample].filter,
+                   views[sample].reason) for (sample, _), (verdict, rater) in latest.items()], unrated
 
 
 def agreement(ratings: list[Rating], unrated: int) -> dict[str, Any]:

@@ -7,14 +7,16 @@ can read what the page shows.
 
 from __future__ import annotations
 
+import heapq
 import html
 import json
 import random
 from collections.abc import Callable, Sequence
 from typing import Any
 
-from navdata.audit.dataset import AnnotationView, Audit, num, pct
+from navdata.audit.dataset import SAMPLE_POOL, AnnotationView, Audit, annotations, num, pct, stratum
 from navdata.audit.plots import COLOURS, bars, data_uri, histograms, step_map
+from navdata.audit.sketches import HLL_ERROR
 from sim.mjcf import CAMERA_PRESETS
 
 FIGURES_ID = "audit-figures"
@@ -26,18 +28,20 @@ def e(value: Any) -> str:
 
 
 def choose_samples(audits: Sequence[Audit], n: int, seed: int) -> list[list[AnnotationView]]:
-    """`n` kept annotations of the first dataset (seeded); for a second dataset the same steps where it
-    annotated them too (two annotators on one recipe show the same step side by side), else its own picks."""
-    first = [a for a in audits[0].views if a.kept]
+    """`n` kept annotations of the first dataset (seeded, from its pools); for a second dataset the same steps
+    where it annotated them too (two annotators on one recipe show the same step side by side), else its own
+    picks."""
+    first = [v for pool in audits[0].pools.values() for v in pool]
     picked = _stratified(first, audits[0].dataset.rows, n, random.Random(seed))
     out = [picked]
     for other in audits[1:]:
-        by_id = {other.dataset.rows[a.index]["sample_id"]: a for a in other.views}
-        same = [by_id.get(audits[0].dataset.rows[a.index]["sample_id"]) for a in picked]
+        wanted = {a.sample_id for a in picked}
+        by_id = {v.sample_id: v for v in annotations(other.dataset) if v.sample_id in wanted}
+        same = [by_id.get(a.sample_id) for a in picked]
         if sum(v is not None for v in same) >= len(picked) / 2:
             out.append([v for v in same if v is not None])
         else:
-            own = [a for a in other.views if a.kept]
+            own = [v for pool in other.pools.values() for v in pool]
             out.append(_stratified(own, other.dataset.rows, n, random.Random(seed)))
     return out
 
@@ -48,8 +52,7 @@ def _stratified(views: Sequence[AnnotationView], rows: Sequence[dict[str, Any]],
     decisions are read too; in row order."""
     strata: dict[tuple[str, str], list[AnnotationView]] = {}
     for view in views:
-        row = rows[view.index]
-        strata.setdefault((row["task"], (row["think_triggers"] or ["-"])[0]), []).append(view)
+        strata.setdefault(stratum(rows[view.index]), []).append(view)
     pools = [rng.sample(strata[k], len(strata[k])) for k in sorted(strata)]
     picked: list[AnnotationView] = []
     while len(picked) < min(n, len(views)):
@@ -107,11 +110,13 @@ def _glance_rows(a: Audit) -> list[tuple[str, str, str]]:
                                                         "annotations"),
         ("Expert agreement", pct(f["agreement"]["all"]["rate"]), "decision = expert manoeuvre, all annotations"),
         ("Ungrounded objects", ground, ground_all or "objects named, not seen nor told"),
-        ("CoT distinct-2", num(f["diversity"]["cot"]["distinct_2"], 3),
+        ("CoT distinct-2", approx(num(f["diversity"]["cot"]["distinct_2"], 3), f["diversity"]["cot"]["exact"]),
          f"distinct-1 {num(f['diversity']['cot']['distinct_1'], 3)}, "
          f"distinct-3 {num(f['diversity']['cot']['distinct_3'], 3)}"),
-        ("Repeated CoT", pct(f["repetition"]["cot"]["rate"]), "same reasoning at another step"),
-        ("Repeated summary", pct(f["repetition"]["summary"]["rate"]), "same summary at another step"),
+        ("Repeated CoT", approx(pct(f["repetition"]["cot"]["rate"]), f["repetition"]["cot"]["exact"]),
+         "same reasoning at another step"),
+        ("Repeated summary", approx(pct(f["repetition"]["summary"]["rate"]), f["repetition"]["summary"]["exact"]),
+         "same summary at another step"),
     ]
 
 
@@ -179,15 +184,11 @@ def _drops_section(audits: Sequence[Audit]) -> str:
         agree = "" if d["shards_agree"] else \
             '<p class="warn">The ledger and the shards disagree on the drop reasons: run navdata verify.</p>'
         rows = [[x["filter"], x["reason"], x["count"], pct(x["count"] / d["annotations"])] for x in d["by_reason"]]
-        examples: dict[tuple[str, str], AnnotationView] = {}
-        for v in a.views:
-            if not v.kept:
-                examples.setdefault((v.filter, v.reason), v)
         shown = "".join(
             f'<div class="drop"><span class="tag bad">{e(v.filter)}: {e(v.reason)}</span> '
             f'<span class="muted">score {e(num(v.score, 1))}{" · " + e(v.detail) if v.detail else ""} · sample '
             f'{e(a.dataset.rows[v.index]["sample_id"])}</span><div class="text small">{e(v.think or v.raw)}</div></div>'
-            for v in examples.values())
+            for v in a.drop_examples)
         return (funnel + agree + _row(_img(charts[k], "drops"), _table(["filter", "reason", "dropped",
                                                                           "of annotated"], rows, 2))
                 + f"<h4>One dropped annotation per reason</h4>{shown}")
@@ -219,8 +220,10 @@ def _text_section(audits: Sequence[Audit]) -> str:
 
     def diversity(_: int, a: Audit) -> str:
         d, r = a.figures["diversity"], a.figures["repetition"]
-        rows = [[name, f"{d[key]['tokens']:,}", num(d[key]["distinct_1"], 4), num(d[key]["distinct_2"], 4),
-                 num(d[key]["distinct_3"], 4), f"{r[key]['distinct']:,} / {r[key]['texts']:,}", pct(r[key]["rate"])]
+        rows = [[name, f"{d[key]['tokens']:,}",
+                 *(approx(num(d[key][f"distinct_{n}"], 4), d[key]["exact"]) for n in (1, 2, 3)),
+                 approx(f"{r[key]['distinct']:,} / {r[key]['texts']:,}", r[key]["exact"]),
+                 approx(pct(r[key]["rate"]), r[key]["exact"])]
                 for name, key in (("reasoning", "cot"), ("summary", "summary"))]
         top = "".join(f'<li><span class="count">&times;{n}</span> {e(text)}</li>' for text, n in r["cot"]["top"])
         top_html = f"<h4>Most reused reasoning</h4><ol class=reused>{top}</ol>" if top else \
@@ -228,7 +231,9 @@ def _text_section(audits: Sequence[Audit]) -> str:
         return (_table(["", "tokens", "distinct-1", "distinct-2", "distinct-3", "distinct texts", "repeated"], rows)
                 + '<p class="muted">Distinct-n: distinct word n-grams over all n-grams of the kept texts '
                   "(it falls as a corpus grows, so compare datasets of similar size). Repeated: share of texts "
-                  "whose lower-cased, whitespace-collapsed form occurs at another step too.</p>" + top_html)
+                  "whose lower-cased, whitespace-collapsed form occurs at another step too.</p>"
+                + (_APPROX_NOTE if not all(d[k]["exact"] and r[k]["exact"] for k in ("cot", "summary")) else "")
+                + top_html)
 
     def grounding(_: int, a: Audit) -> str:
         g = a.figures["grounding"]
@@ -262,8 +267,10 @@ def _teaching_section(audits: Sequence[Audit]) -> str:
         con = t["contradictions"]
         tr, mem, stop = t["trajectory"], t["memory"], t["stop_distance"]
         return (
-            _table(["sentences", "skeletons", "top-20 share"], [[f"{sk['sentences']:,}", f"{sk['skeletons']:,}",
-                                                                  pct(sk["top_share"])]])
+            _table(["sentences", "skeletons", "top-20 share"], [[
+                f"{sk['sentences']:,}", approx(f"{sk['skeletons']:,}", "skeletons_relative_error" not in sk),
+                approx(pct(sk["top_share"]), "count_error" not in sk)]])
+            + ("" if sk["exact"] else _skeleton_note(sk))
             + f"<h4>Most common skeletons</h4><ol class=reused>{top}</ol>"
             + _table(["size-matched", "words", "distinct-1", "distinct-2", "distinct-3"], [
                 ["reasoning", f"{sm['words']:,}", num(sm["distinct_1"], 3), num(sm["distinct_2"], 3),
@@ -279,6 +286,8 @@ def _teaching_section(audits: Sequence[Audit]) -> str:
                      [[", ".join(f"{k} {v}" for k, v in stop["by_task"].items()) or "none", stop["stops"],
                        num(stop["median_m"], 2), num(stop["p95_m"], 2), num(stop["max_m"], 2),
                        pct(stop["share_within"])]])
+            + (f'<p class="muted">Stop distances past 4,096 distinct values: median and p95 to within '
+               f'{stop["resolution_m"] / 2:.3f} m (binned).</p>' if stop["resolution_m"] else "")
             + _table(["memory (last step of each episode)", "value"],
                      [[k, v if not isinstance(v, float) else num(v, 2)] for k, v in mem.items()])
             + (f'<p class="warn">By construction: {e(t["by_construction"])}</p>' if t["by_construction"] else "")
@@ -302,7 +311,8 @@ def _gallery_section(audits: Sequence[Audit]) -> str:
 
     def cell(_: int, a: Audit) -> str:
         ds = a.dataset
-        ids = [e for e, ep in sorted(ds.episodes.items()) if ep["task"] == "imagenav"][:GALLERY_PHOTOS]
+        ids = heapq.nsmallest(GALLERY_PHOTOS, (ep["episode_id"] for ep in ds.episodes.stream(["episode_id", "task"])
+                                               if ep["task"] == "imagenav"))
         tiles = []
         for episode_id in ids:
             photo = ds.goal_image(episode_id)
@@ -386,7 +396,30 @@ def _sample_card(a: Audit, view: AnnotationView, frames: int) -> str:
 def _samples_section(audits: Sequence[Audit], samples: Sequence[Sequence[AnnotationView]], frames: int) -> str:
     body = _columns(audits, lambda k, a: "".join(_sample_card(a, v, frames) for v in samples[k])
                     or '<p class="muted">No kept annotations to show.</p>')
-    return _section("samples", f"A sample of annotated steps (last {frames} frames each)", body)
+    note = (f'<p class="muted">Drawn, seeded, from pools of up to {SAMPLE_POOL} kept annotations per (task, first '
+            "trigger), each a uniform sample of its stratum.</p>")
+    return _section("samples", f"A sample of annotated steps (last {frames} frames each)", note + body)
+
+
+_APPROX_NOTE = (f'<p class="muted">&asymp;: estimated in fixed memory, as the build is past the exact limits: '
+                f"distinct n-grams by HyperLogLog (relative standard error {HLL_ERROR:.2%}), distinct and "
+                "repeated texts from a uniform sample of 4,096 distinct texts (the k smallest hashes).</p>")
+
+
+def approx(value: str, exact: bool) -> str:
+    """A figure, marked with "≈" when it is an estimate."""
+    return value if exact else f"\u2248 {value}"
+
+
+def _skeleton_note(sk: dict[str, Any]) -> str:
+    parts = []
+    if "skeletons_relative_error" in sk:
+        parts.append(f"skeletons counted by HyperLogLog (relative standard error {sk['skeletons_relative_error']:.2%})")
+    if "count_error" in sk:
+        bound = 20 * sk["count_error"] / sk["sentences"] if sk["sentences"] else 0.0
+        parts.append(f"the most common counted by heavy hitters: each count at most {sk['count_error']:,} short, "
+                     f"the top-20 share at most {bound:.2%} short")
+    return f'<p class="muted">&asymp;: {e("; ".join(parts))}.</p>'
 
 
 def _section(anchor: str, title: str, body: str) -> str:

@@ -9,11 +9,13 @@ import math
 import re
 from collections import Counter
 from collections.abc import Iterable
+from itertools import chain
 from pathlib import Path
 from typing import Any
 
 from annotators.records import OBJECT_VOCABULARY
 from filters.consistency import contradictions
+from navdata.audit.sketches import HLL_ERROR, HeavyHitters, HyperLogLog, hash64
 
 SIZE_MATCHED_WORDS = 8710  # the issue's count: the first 8,710 words of reasoning
 REFERENCE_TEXT = Path(__file__).resolve().parents[2] / "README.md"  # plain technical prose, for scale
@@ -53,14 +55,26 @@ def skeleton(sentence: str) -> str:
     return out
 
 
+SKELETON_CAPACITY = 4096  # skeletons counted by the heavy hitters: exact while at most twice this many are seen
+
+
 def skeleton_figures(texts: Iterable[str], top: int = 20) -> dict[str, Any]:
-    """How many sentence skeletons the texts use, and the share of sentences the `top` most common cover."""
-    counts = Counter(skeleton(s) for t in texts for s in sentences(t))
-    total = sum(counts.values())
-    most = counts.most_common(top)
-    return {"sentences": total, "skeletons": len(counts),
+    """How many sentence skeletons the texts use, and the share of sentences the `top` most common cover, in fixed
+    memory: the distinct count is a HyperLogLog (exact up to its sparse limit), the most common ones are heavy
+    hitters (exact counts while no more than 2 x SKELETON_CAPACITY skeletons were seen; past that, each is at most
+    `count_error` short, so the top share is at most top x count_error / sentences short)."""
+    distinct, common = HyperLogLog(), HeavyHitters(SKELETON_CAPACITY)
+    for text in texts:
+        shapes = [skeleton(s) for s in sentences(text)]
+        distinct.add([hash64(s) for s in shapes])
+        for shape in shapes:
+            common.add(shape)
+    total, most = common.total, common.most_common(top)
+    return {"sentences": total, "skeletons": distinct.count(),
             "top_share": sum(n for _, n in most) / total if total else 0.0,
-            "top": [[s, n] for s, n in most[:10]]}
+            "top": [[s, n] for s, n in most[:10]], "exact": distinct.exact and common.exact,
+            **({} if distinct.exact else {"skeletons_relative_error": HLL_ERROR}),
+            **({} if common.exact else {"count_error": common.error})}
 
 
 def size_matched_distinct(texts: Iterable[str], n_words: int = SIZE_MATCHED_WORDS) -> dict[str, Any]:
@@ -257,27 +271,25 @@ def memory_figures(rows: Iterable[dict[str, Any]]) -> dict[str, Any]:
     searched, a room's entry repeated within one memory), and whether memory is acted on: of the rooms noted as
     searched, how many the robot thought in again later (a revisit) and how many it kept out of (avoided). Rows in
     order, each episode's rows together (as shards store them); one episode is held at a time."""
-    ends: list[tuple[int, int, int, int]] = []
-    searched = revisited = 0
-    episode, current = None, _EpisodeMemory()
-    for row in rows:
-        if row["episode_id"] != episode:
+    t: Counter[str] = Counter()  # sums over episodes, so nothing is kept per episode
+    entries_max, episode, current = 0, None, _EpisodeMemory()
+    for row in chain(rows, [None]):  # None: the end, which closes the last episode
+        if row is None or row["episode_id"] != episode:
             if episode is not None:
-                ends.append(current.last())
-                searched, revisited = searched + len(current.searched), revisited + len(current.revisited)
+                entries, rooms, notes, twice = current.last()
+                t.update(episodes=1, entries=entries, rooms=rooms, notes=notes, twice=twice,
+                         searched=len(current.searched), revisited=len(current.revisited))
+                entries_max = max(entries_max, entries)
+            if row is None:
+                break
             episode, current = row["episode_id"], _EpisodeMemory()
         current.step(row)
-    if episode is not None:
-        ends.append(current.last())
-        searched, revisited = searched + len(current.searched), revisited + len(current.revisited)
-    n = len(ends)
-    return {"episodes": n, "entries_mean": sum(e[0] for e in ends) / n if n else None,
-            "entries_max": max((e[0] for e in ends), default=0),
-            "rooms_named_mean": sum(e[1] for e in ends) / n if n else None,
-            "entries_naming_a_room": sum(e[1] for e in ends), "searched_notes": sum(e[2] for e in ends),
-            "same_room_twice": sum(e[3] for e in ends), "rooms_noted_searched": searched,
-            "searched_rooms_revisited": revisited,
-            "revisits_avoided": (searched - revisited) / searched if searched else None}
+    n = t["episodes"]
+    return {"episodes": n, "entries_mean": t["entries"] / n if n else None, "entries_max": entries_max,
+            "rooms_named_mean": t["rooms"] / n if n else None, "entries_naming_a_room": t["rooms"],
+            "searched_notes": t["notes"], "same_room_twice": t["twice"], "rooms_noted_searched": t["searched"],
+            "searched_rooms_revisited": t["revisited"],
+            "revisits_avoided": (t["searched"] - t["revisited"]) / t["searched"] if t["searched"] else None}
 
 
 BY_CONSTRUCTION = {
