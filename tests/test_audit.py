@@ -271,9 +271,9 @@ def test_report_renders_in_headless_chromium(built: tuple[Path, Path], tmp_path:
     first = re.search(r'alt="step \d+" src="data:image/jpeg;base64,([^"]+)"', out.read_text()).group(1)
     frame = cv2.imdecode(np.frombuffer(base64.b64decode(first), np.uint8), cv2.IMREAD_COLOR)
     template = cv2.resize(frame, (124, 124), interpolation=cv2.INTER_LINEAR)  # inside its 2 px border
-    score = cv2.matchTemplate(page, template, cv2.TM_CCOEFF_NORMED).max()
-    assert score > 0.8, f"the first frame is not rendered (best match {score:.2f})"
-    y, x = np.unravel_index(cv2.matchTemplate(page, template, cv2.TM_CCOEFF_NORMED).argmax(), page.shape[:2])
+    scores = cv2.matchTemplate(page, template, cv2.TM_CCOEFF_NORMED)
+    assert scores.max() > 0.8, f"the first frame is not rendered (best match {scores.max():.2f})"
+    y, x = np.unravel_index(scores.argmax(), scores.shape)  # the scores' shape: the page's is wider
     region = page[y : y + 124, x : x + 124].reshape(-1, 3)
     assert len(np.unique(region // 16, axis=0)) > 10, "the frame region holds an image, not a flat fill"
 

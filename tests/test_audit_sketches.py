@@ -9,49 +9,38 @@ from collections import Counter
 import numpy as np
 import pytest
 
-from navdata.audit.sketches import (
-    HLL_ERROR,
-    SPARSE_LIMIT,
-    DistinctSample,
-    Distribution,
-    HeavyHitters,
-    HyperLogLog,
-    Reservoir,
-    hash64,
-    ngram_hashes,
-    token_hashes,
-)
+from navdata.audit import sketches as sk
 
 
 def test_hyperloglog_is_exact_while_sparse_and_within_its_bound_at_200k() -> None:
-    small = HyperLogLog()
+    small = sk.HyperLogLog()
     for k in range(3):  # repeats do not count
-        small.add([hash64(f"item {i}") for i in range(1000 * (k + 1))])
+        small.add([sk.hash64(f"item {i}") for i in range(1000 * (k + 1))])
     assert small.exact and small.count() == 3000
-    big = HyperLogLog()
+    big = sk.HyperLogLog()
     for start in range(0, 200_000, 10_000):
-        big.add([hash64(f"item {i}") for i in range(start, start + 10_000)])
-        big.add([hash64(f"item {i}") for i in range(start, start + 500)])  # seen again
+        big.add([sk.hash64(f"item {i}") for i in range(start, start + 10_000)])
+        big.add([sk.hash64(f"item {i}") for i in range(start, start + 500)])  # seen again
     count = big.count()
-    assert not big.exact and 200_000 > SPARSE_LIMIT
-    assert abs(count - 200_000) / 200_000 < 3 * HLL_ERROR  # three standard errors: 2.4 %
+    assert not big.exact and sk.SPARSE_LIMIT < 200_000
+    assert abs(count - 200_000) / 200_000 < 3 * sk.HLL_ERROR  # three standard errors: 2.4 %
     assert count != 200_000  # an estimate, not a set in disguise
 
 
 def test_ngram_hashes_tell_ngrams_apart_like_tuples() -> None:
-    tokens = "a b a b c a b".split()
-    h = token_hashes(tokens)
+    tokens = ["a", "b", "a", "b", "c", "a", "b"]
+    h = sk.token_hashes(tokens)
     for n in (1, 2, 3):
         grams = [tuple(tokens[i : i + n]) for i in range(len(tokens) - n + 1)]
-        assert len(set(ngram_hashes(h, n).tolist())) == len(set(grams))
-    assert len(ngram_hashes(h[:2], 3)) == 0
+        assert len(set(sk.ngram_hashes(h, n).tolist())) == len(set(grams))
+    assert len(sk.ngram_hashes(h[:2], 3)) == 0
 
 
 def test_heavy_hitters_find_the_true_top_of_a_skewed_stream() -> None:
     rng = random.Random(0)
     stream = [min(int(rng.paretovariate(1.1)), 50_000) for _ in range(200_000)]  # Zipf-like, long tail
     truth = Counter(stream)
-    hh = HeavyHitters(capacity=256)
+    hh = sk.HeavyHitters(capacity=256)
     for key in stream:
         hh.add(key)
     assert not hh.exact and hh.error <= len(stream) / 257
@@ -59,21 +48,21 @@ def test_heavy_hitters_find_the_true_top_of_a_skewed_stream() -> None:
     assert [k for k, _ in top] == [k for k, _ in truth.most_common(20)]
     for key, count in top:
         assert count <= truth[key] <= count + hh.error
-    exact = HeavyHitters(capacity=256)
+    exact = sk.HeavyHitters(capacity=256)
     for key in "abracadabra":
         exact.add(key)
     assert exact.exact and exact.most_common(2) == [("a", 5), ("b", 2)]
 
 
 def test_distinct_sample_counts_singletons() -> None:
-    small = DistinctSample(k=100)
+    small = sk.DistinctSample(k=100)
     for key in [1, 2, 2, 3, 3, 3]:
-        small.add(hash64(str(key)))
+        small.add(sk.hash64(str(key)))
     assert small.exact and (small.distinct(), small.singletons()) == (3, 1)
-    big = DistinctSample(k=4096)
+    big = sk.DistinctSample(k=4096)
     for i in range(50_000):  # 50k keys, every third one seen twice: 33,333 singletons
         for _ in range(1 + (i % 3 == 0)):
-            big.add(hash64(f"text {i}"))
+            big.add(sk.hash64(f"text {i}"))
     assert not big.exact
     assert big.distinct() == pytest.approx(50_000, rel=3 / (4096 - 2) ** 0.5)
     assert big.singletons() == pytest.approx(33_333, rel=0.06)
@@ -81,7 +70,7 @@ def test_distinct_sample_counts_singletons() -> None:
 
 def test_distribution_is_exact_then_binned() -> None:
     values = [3, 1, 4, 1, 5, 9, 2, 6]
-    d = Distribution(1.0)
+    d = sk.Distribution(1.0)
     for v in values:
         d.add(v)
     s = d.stats()
@@ -89,7 +78,7 @@ def test_distribution_is_exact_then_binned() -> None:
     assert (s["min"], s["max"], s["count"]) == (1, 9, 8) and "resolution" not in s
     rng = np.random.default_rng(0)
     many = rng.uniform(0, 10, 20_000)
-    d = Distribution(0.01, exact_values=1000)
+    d = sk.Distribution(0.01, exact_values=1000)
     for v in many:
         d.add(float(v))
     s = d.stats()
@@ -98,7 +87,7 @@ def test_distribution_is_exact_then_binned() -> None:
 
 
 def test_reservoir_is_seeded_and_picks_the_same_keys_in_two_streams() -> None:
-    a, b = Reservoir(5), Reservoir(5)
+    a, b = sk.Reservoir(5), sk.Reservoir(5)
     for i in range(1000):
         a.add(f"s{i}", i)
     for i in reversed(range(1000)):
