@@ -93,3 +93,33 @@ def test_reservoir_is_seeded_and_picks_the_same_keys_in_two_streams() -> None:
     for i in reversed(range(1000)):
         b.add(f"s{i}", i)
     assert sorted(a.items()) == sorted(b.items()) and len(a.items()) == 5
+
+
+def test_audit_text_figures_past_the_exact_limits_stay_within_their_bounds() -> None:
+    """A corpus past the sparse limit: distinct-n and the top skeletons against an exact recount."""
+    from navdata.audit.dataset import distinct_n, words
+    from navdata.audit.text import SKELETON_CAPACITY, skeleton, skeleton_figures
+    from navdata.audit.text import sentences as sentences_of
+
+    rng = random.Random(1)
+    vocabulary = [f"w{i}" for i in range(3000)]
+    texts = [" ".join(rng.choice(vocabulary) for _ in range(30)) for _ in range(4000)]  # ~116k distinct bigrams
+    for n in (2, 3):
+        grams = [tuple(t[i : i + n]) for t in map(words, texts) for i in range(len(t) - n + 1)]
+        exact = len(set(grams)) / len(grams)
+        assert len(set(grams)) > sk.SPARSE_LIMIT
+        assert distinct_n(texts, n) == pytest.approx(exact, rel=3 * sk.HLL_ERROR)
+    def name(k: int) -> str:  # letters only: numbers would become NUM in the skeleton
+        return "".join("abcdefghijklmnopqrstuvwxyz"[int(d)] for d in str(k))
+
+    common = [f"I go {name(k)} now." for k in range(20)]  # 20 frequent shapes among 5 x capacity rare ones
+    sentences = [rng.choice(common) if rng.random() < 0.5 else f"Rare shape q{name(k)}."
+                 for k in range(10 * SKELETON_CAPACITY)]
+    texts = [" ".join(sentences[i : i + 4]) for i in range(0, len(sentences), 4)]
+    figures = skeleton_figures(texts)
+    counts = Counter(skeleton(s) for t in texts for s in sentences_of(t))
+    assert not figures["exact"] and figures["sentences"] == sum(counts.values())
+    true_share = sum(c for _, c in counts.most_common(20)) / figures["sentences"]
+    bound = 20 * figures["count_error"] / figures["sentences"]
+    assert true_share - bound <= figures["top_share"] <= true_share
+    assert figures["skeletons"] == pytest.approx(len(counts), rel=3 * sk.HLL_ERROR)
