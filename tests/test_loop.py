@@ -84,28 +84,38 @@ def test_a_round_collects_expert_corrected_shards_on_training_apartments(start, 
     assert (tmp_path / "out/report.html").read_text().startswith("<!doctype html>")
 
 
-def test_a_loop_killed_mid_round_resumes_to_the_same_result(reference, tmp_path: Path) -> None:
-    spec_path, expected_report = reference
-    out = tmp_path / "out"
+def kill_and_resume(spec_path: Path, out: Path, marker: str) -> dict:
+    """Run the loop in a subprocess, SIGKILL it once `out/marker` exists (while it still runs), rerun the same
+    line, and return the rerun's report."""
     env = os.environ | {"PYTHONPATH": str(REPO)}
-    victim = subprocess.Popen([sys.executable, "-m", "navdata.cli", "loop", str(spec_path), "--out", str(out),
-                               "--quiet"], env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
+    line = [sys.executable, "-m", "navdata.cli", "loop", str(spec_path), "--out", str(out), "--quiet"]
+    victim = subprocess.Popen(line, env=env, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE, text=True)
     deadline = time.monotonic() + 600
-    while not (out / "round-00/eval.json").exists():  # killed inside the round, before its collection
+    while not (out / marker).exists():
         assert victim.poll() is None and time.monotonic() < deadline, victim.communicate()
-        time.sleep(0.05)
+        time.sleep(0.01)
     victim.send_signal(signal.SIGKILL)
     victim.wait()
-    rerun = subprocess.run([sys.executable, "-m", "navdata.cli", "loop", str(spec_path), "--out", str(out),
-                            "--quiet"], env=env, capture_output=True, text=True, timeout=900)
+    assert victim.returncode == -signal.SIGKILL, "the loop finished before it could be killed"
+    assert not (out / "report.json").exists()
+    rerun = subprocess.run(line, env=env, capture_output=True, text=True, timeout=900)
     assert rerun.returncode == 0, rerun.stderr
-    report = json.loads((out / "report.json").read_text())
+    return json.loads((out / "report.json").read_text())
 
+
+def assert_same_result(report: dict, expected: dict) -> None:
+    """The same figures in every round and at the end, and bit-identical final weights."""
     def comparable(r: dict) -> dict:
         return {"rounds": [{k: v for k, v in row.items() if k not in ("checkpoint", "parent_checkpoint")}
                            for row in r["rounds"]], "final": r["final_eval"]["figures"]}
 
-    assert comparable(report) == comparable(expected_report)
+    assert comparable(report) == comparable(expected)
     weights = load_file(str(Path(report["rounds"][-1]["checkpoint"]) / "model.safetensors"))
-    expected = load_file(str(Path(expected_report["rounds"][-1]["checkpoint"]) / "model.safetensors"))
-    assert weights.keys() == expected.keys() and all((weights[k] == expected[k]).all() for k in weights)
+    reference = load_file(str(Path(expected["rounds"][-1]["checkpoint"]) / "model.safetensors"))
+    assert weights.keys() == reference.keys() and all((weights[k] == reference[k]).all() for k in weights)
+
+
+def test_a_loop_killed_mid_round_resumes_to_the_same_result(reference, tmp_path: Path) -> None:
+    spec_path, expected_report = reference
+    # killed inside the round, before its collection
+    assert_same_result(kill_and_resume(spec_path, tmp_path / "out", "round-00/eval.json"), expected_report)

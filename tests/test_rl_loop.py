@@ -11,7 +11,7 @@ from pathlib import Path
 import datasets
 import numpy as np
 import pytest
-from test_loop import REPO, _spec, start  # noqa: F401  (start: the module fixture)
+from test_loop import REPO, _spec, assert_same_result, kill_and_resume, start  # noqa: F401  (start: a fixture)
 
 from navdata.loop import load_loop, run_loop
 from navdata.manifest import verify
@@ -26,6 +26,13 @@ def rl_round(start, tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, dic
     spec_path = _spec(root / "loop.yaml", nav, checkpoint,
                       train={"steps_per_round": 2, "rl_lambda": LAMBDA, "rl_batch_size": 2})
     return root, run_loop(*load_loop(spec_path), root / "out", progress=False)
+
+
+def test_an_rl_round_killed_in_post_training_resumes_to_the_same_result(rl_round, tmp_path: Path) -> None:
+    root, expected = rl_round
+    # killed once logp_old is recorded, inside post-training: the rerun must replay to the same weights
+    report = kill_and_resume(root / "loop.yaml", tmp_path / "out", "round-00/train/rl_reference.json")
+    assert_same_result(report, expected)
 
 
 def test_collected_shards_carry_the_learners_rl_record_and_verify(rl_round) -> None:
