@@ -21,8 +21,10 @@ deterministic given the checkpoint and seeds).
 
 from __future__ import annotations
 
+import copy
 import json
 import shutil
+from collections.abc import Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -30,7 +32,7 @@ from typing import Any
 from tqdm import tqdm
 
 from navdata.fsutil import OutputRefused, claim_output, read_text_capped, write_json_atomic, write_text_atomic
-from navdata.recipe import MAX_CONFIG_BYTES, RecipeError, load_yaml, parse_config, parse_recipe
+from navdata.recipe import MAX_CONFIG_BYTES, RecipeError, load_yaml, parse_config, parse_recipe, set_dotted
 from sim.collect import COLLECT_MODES, RewardRules, TakeoverRules
 from sim.records import TASKS
 
@@ -129,12 +131,15 @@ class LoopSpec:
         return self.train.rl_lambda > 0
 
 
-def load_loop(path: str | Path) -> tuple[LoopSpec, Any]:
-    """The loop spec and its labelling recipe (a recipe without a source section); one-line errors."""
+def load_loop(path: str | Path, settings: Sequence[tuple[str, Any]] = ()) -> tuple[LoopSpec, Any]:
+    """The loop spec and its labelling recipe (a recipe without a source section), with `settings` (dotted key,
+    value; `navdata loop --set`) put over the file's values; one-line errors."""
     data = load_yaml(path)
     if not isinstance(data, dict):
         raise RecipeError(f"{path}: must be a mapping")
-    data = dict(data)
+    data = copy.deepcopy(data)
+    for key, value in settings:
+        set_dotted(data, key, value)
     labeling = data.pop("labeling", None) or {}  # the labelling half of a build recipe, judged as one
     if not isinstance(labeling, dict):
         raise RecipeError("labeling: must be a mapping (annotator, filters, think, memory, shards, camera)")

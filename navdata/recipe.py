@@ -407,6 +407,16 @@ def load_recipe(path: str | Path) -> Recipe:
     return parse_recipe(load_yaml(path))
 
 
+def set_dotted(into: dict[str, Any], dotted: str, value: Any) -> None:
+    """Put one `--set KEY=VALUE` into a config mapping in place, creating the sections its dotted key names."""
+    *sections, last = dotted.split(".")
+    for part in sections:
+        into = into.setdefault(part, {})
+        if not isinstance(into, dict):
+            raise RecipeError(f"--set {dotted}: {part} is given both as a value and as a section")
+    into[last] = value
+
+
 def load_yaml(path: str | Path) -> Any:
     """A YAML config file's data; an unreadable file or bad YAML is a one-line RecipeError."""
     path = Path(path)

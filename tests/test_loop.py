@@ -119,3 +119,19 @@ def test_a_loop_killed_mid_round_resumes_to_the_same_result(reference, tmp_path:
     spec_path, expected_report = reference
     # killed inside the round, before its collection
     assert_same_result(kill_and_resume(spec_path, tmp_path / "out", "round-00/eval.json"), expected_report)
+
+
+def test_set_puts_dotted_keys_over_the_spec_and_bad_ones_are_one_line(start, tmp_path: Path) -> None:
+    nav, checkpoint = start
+    spec_path = _spec(tmp_path / "loop.yaml", nav, checkpoint)
+    spec, recipe = load_loop(spec_path, [("collect.mode", "naive"), ("train.rl_lambda", 0.01),
+                                         ("labeling.annotator", "privileged_v2")])
+    assert (spec.collect.mode, spec.train.rl_lambda, recipe.annotator.name) == ("naive", 0.01, "privileged_v2")
+    assert spec.collect.episodes == {"objectnav": 2}  # the rest of the section is the file's
+    for bad, message in ((["--set", "collect.mode=sideways"], "collect.mode"),
+                         (["--set", "rounds=2", "--set", "rounds.extra=1"], "rounds is given both"),
+                         (["--set", "collect.mode"], "expected KEY=VALUE")):  # argparse's: usage, then the line
+        proc = subprocess.run([sys.executable, "-m", "navdata.cli", "loop", str(spec_path), "--out",
+                               str(tmp_path / "out"), *bad], capture_output=True, text=True, cwd=REPO, timeout=120)
+        assert proc.returncode == 2 and message in proc.stderr.strip().splitlines()[-1], proc.stderr
+        assert "Traceback" not in proc.stderr and not (tmp_path / "out").exists()

@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 import sys
 from collections.abc import Callable
+from typing import Any
 
 # exit codes: 1 a verify mismatch or a failed write (disk full, read-only, output pipe closed), 2 a user error,
 # 3 annotator failures past the error budget, 4 a failed unit
@@ -51,3 +52,16 @@ def ratio(text: str) -> float:
     if not 0 <= value <= 1:
         raise argparse.ArgumentTypeError("must be in [0, 1]")
     return value
+
+
+def setting(text: str) -> tuple[str, Any]:
+    """An argparse type for `KEY=VALUE` of --set: a dotted config key and a YAML value."""
+    import yaml
+
+    key, sep, value = text.partition("=")
+    if not sep or not key or any(not part for part in key.split(".")):
+        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE, e.g. collect.mode=naive")
+    try:
+        return key, yaml.safe_load(value)
+    except yaml.YAMLError:
+        raise argparse.ArgumentTypeError(f"{text!r}: the value is not valid YAML") from None

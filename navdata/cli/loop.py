@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from navdata.cli.args import setting
 from navdata.cli.errors import reported
 
 
@@ -12,7 +13,7 @@ from navdata.cli.errors import reported
 def run_loop_command(args: argparse.Namespace) -> int:
     from navdata.loop import load_loop, run_loop
 
-    spec, recipe = load_loop(args.loop)
+    spec, recipe = load_loop(args.loop, args.set)
     report = run_loop(spec, recipe, Path(args.out).resolve(), progress=not args.quiet)
     for row in report["rounds"]:
         print(f"  round {row['round']}: {_figures(row['eval'])}  kept {row['collected']['kept_episodes']} episodes")
@@ -37,5 +38,8 @@ def register(subparsers: argparse._SubParsersAction) -> None:
         "original shards plus the collected ones. Rerun the same command to resume.")
     parser.add_argument("loop", help="loop spec YAML, e.g. manifests/loop-compact.yaml")
     parser.add_argument("--out", required=True, help="loop folder: one round-NN/ per round, report.json/.html")
+    parser.add_argument("--set", type=setting, action="append", default=[], metavar="KEY=VALUE",
+                        help="override one spec key on top of LOOP (repeatable; dotted for sections; recorded in "
+                        "DIR/loop.json), e.g. --set collect.mode=naive --set train.rl_lambda=0.01")
     parser.add_argument("--quiet", action="store_true", help="no progress bars")
     parser.set_defaults(handler=run_loop_command)

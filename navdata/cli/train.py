@@ -11,7 +11,7 @@ import os
 from pathlib import Path
 from typing import Any
 
-from navdata.cli.args import fail, int_within
+from navdata.cli.args import fail, int_within, setting
 
 # What the trainer writes under RUN, logged as the tool's: a fresh run that fails before its first checkpoint removes
 # exactly these, and nothing a user put beside them
@@ -21,6 +21,7 @@ RUN_FILES = ("run.json", "run.json.tmp", "metrics.jsonl")
 
 def run_train(args: argparse.Namespace) -> int:
     from navdata.fsutil import OutputRefused, claim_output, claim_path
+    from navdata.recipe import set_dotted
     from trainers.config import PRESETS, load_config
     from trainers.data import read_manifest
     from trainers.train import train
@@ -31,7 +32,7 @@ def run_train(args: argparse.Namespace) -> int:
     if args.streaming:
         overrides["streaming"] = True
     for key, value in args.set:
-        _nest(overrides, key, value)
+        set_dotted(overrides, key, value)
     cfg = load_config(args.config, args.preset, overrides)  # a bad config: ValueError, one line, exit 2
     for d in args.data:  # before the output is claimed: bad data leaves nothing behind
         read_manifest(d)
@@ -62,28 +63,6 @@ def run_train(args: argparse.Namespace) -> int:
     return 0
 
 
-def _setting(text: str) -> tuple[str, Any]:
-    """`KEY=VALUE` of --set: a dotted config key and a YAML value."""
-    import yaml
-
-    key, sep, value = text.partition("=")
-    if not sep or not key or any(not part for part in key.split(".")):
-        raise argparse.ArgumentTypeError(f"{text!r}: expected KEY=VALUE, e.g. use_memory=false")
-    try:
-        return key, yaml.safe_load(value)
-    except yaml.YAMLError:
-        raise argparse.ArgumentTypeError(f"{text!r}: the value is not valid YAML") from None
-
-
-def _nest(into: dict[str, Any], dotted: str, value: Any) -> None:
-    *parents, last = dotted.split(".")
-    for part in parents:
-        into = into.setdefault(part, {})
-        if not isinstance(into, dict):
-            raise ValueError(f"--set {dotted}: {part} is given both as a value and as a section")
-    into[last] = value
-
-
 def register(sub: Any) -> None:
     tr = sub.add_parser(
         "train", help="train a VLA on navdata build / mix outputs (rerun the same line to resume)",
@@ -100,7 +79,7 @@ def register(sub: Any) -> None:
     tr.add_argument("--streaming", action="store_true",
                     help="read --data as `datasets` streams (as `streaming: true` in the config; needs "
                     "model.cache_features: false)")
-    tr.add_argument("--set", type=_setting, action="append", default=[], metavar="KEY=VALUE",
+    tr.add_argument("--set", type=setting, action="append", default=[], metavar="KEY=VALUE",
                     help="override one config key on top of CONFIG (repeatable; dotted for sections), e.g. "
                     "--set use_memory=false, --set model.hidden_size=384")
     tr.add_argument("--quiet", action="store_true", help="no progress bar")
