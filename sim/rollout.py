@@ -5,6 +5,7 @@
 
 from __future__ import annotations
 
+import atexit
 import dataclasses
 import math
 import zlib
@@ -225,8 +226,9 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
         pose = poses[k]
         place_people(world, spec, k)
         rgb, depth, seg = world.render(pose, depth=cfg.depth)
+        fractions = world.pixel_fractions(seg)
         visible = tuple(dataclasses.replace(v, outfit=outfits[v.instance_id]) if v.instance_id in outfits else v
-                        for v in world.visible(pose, seg, cfg.visible_fraction))
+                        for v in world.visible_in(pose, fractions, cfg.visible_fraction))
         room = scene.layout.room_at(pose.x, pose.y)
         room_id = room.room_id if room else "outside"
         previous = frames[-1][2].room_id if frames else room_id
@@ -237,7 +239,7 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
         if tracking:
             tx, ty = spec.people[0].path[min(k, len(spec.people[0].path) - 1), :2]
             goal_distance = math.hypot(tx - pose.x, ty - pose.y)
-            frac = world.pixel_fractions(seg).get(n_objects, 0.0)
+            frac = fractions.get(n_objects, 0.0)
             goal_visible = cfg.visible_fraction <= frac < MAX_VIEW_FRACTION
             others = [math.hypot(p.path[min(k, len(p.path) - 1), 0] - pose.x,
                                  p.path[min(k, len(p.path) - 1), 1] - pose.y) for p in spec.people[1:]]
@@ -330,14 +332,48 @@ def make_specs(scene: Scene, task: str, count: int, seed: int, cfg: RolloutConfi
         yield spec
 
 
+_IDLE: dict[tuple, Scene] = {}  # the scene the last finished rollouts of this process used, kept for the next
+
+
+def release_scenes() -> None:
+    """Close the scene kept for the next rollouts (its render contexts and MuJoCo model go with it)."""
+    while _IDLE:
+        _IDLE.popitem()[1].close()
+
+
+def _checkout_scene(key: tuple, scene: SceneConfig | None, cfg: RolloutConfig) -> Scene:
+    """The kept scene of this apartment, reset to as built, else a fresh one: a build runs an apartment's units
+    one after another, and building its scene (layout, view points, MuJoCo model, render contexts) costs about
+    as much as rendering a hundred frames."""
+    built = _IDLE.pop(key, None)
+    if built is None:
+        return Scene.build(key[0], scene, cfg)
+    built.world.reset()
+    return built
+
+
+def _keep_scene(key: tuple, built: Scene) -> None:
+    """Keep `built` for the next rollouts in its apartment, closing the one kept before it."""
+    release_scenes()
+    _IDLE[key] = built
+    atexit.unregister(release_scenes)  # registered last, so it runs before the GL context's own exit handler
+    atexit.register(release_scenes)
+
+
 def rollout_episodes(scene_seed: int, task: str, count: int, *, seed: int, scene: SceneConfig | None = None,
                      rollout: RolloutConfig | None = None, task_split: str | None = None,
                      split: str = "train") -> Iterator[Episode]:
-    """`count` expert episodes of `task` in the apartment of `scene_seed`; deterministic in its arguments."""
+    """`count` expert episodes of `task` in the apartment of `scene_seed`; deterministic in its arguments.
+
+    The scene is kept for the next call in the same apartment (one scene per process); a reused scene renders
+    the same bytes as a fresh one, so the episodes do not depend on what ran before."""
     cfg = rollout or RolloutConfig()
-    built = Scene.build(scene_seed, scene, cfg)
+    key = (scene_seed, scene or SceneConfig(), cfg.camera, cfg.width, cfg.height, cfg.visibility)
+    built = _checkout_scene(key, scene, cfg)
     try:
         for spec in make_specs(built, task, count, seed, cfg, task_split):
             yield run_expert(built, spec, cfg, split)
-    finally:
+    except BaseException:  # a failed or abandoned run may leave the world mid-episode
         built.close()
+        raise
+    _keep_scene(key, built)

@@ -68,6 +68,14 @@ class World:
         self._merged: dict[tuple[int, int], MergedView] = {}
         self._drawn = np.arange(self.model.ngeom)  # model geoms in the scene of the last render
         self._centers = np.array([[i.x, i.y] for i in layout.instances] + [[0.0, 0.0]] * PERSON_SLOTS)
+        self._as_built = (self.model.geom_rgba.copy(), list(self.labels))
+        self.park_everyone()
+
+    def reset(self) -> None:
+        """Back to the state as built (people parked, undressed): a reused world renders as a fresh one would."""
+        rgba, labels = self._as_built
+        self.model.geom_rgba[:] = rgba
+        self.labels[:] = labels
         self.park_everyone()
 
     def _context(self) -> mujoco.MjrContext:
@@ -195,8 +203,13 @@ class World:
     def visible(self, pose: Pose, labels: np.ndarray,
                 min_fraction: float = MIN_VISIBLE_FRACTION) -> tuple[VisibleInstance, ...]:
         """Instances and people covering at least `min_fraction` of the frame, nearest first."""
+        return self.visible_in(pose, self.pixel_fractions(labels), min_fraction)
+
+    def visible_in(self, pose: Pose, fractions: dict[int, float],
+                   min_fraction: float = MIN_VISIBLE_FRACTION) -> tuple[VisibleInstance, ...]:
+        """`visible` from the label shares `pixel_fractions` gave, for a caller that needs them too."""
         out = []
-        for k, frac in self.pixel_fractions(labels).items():
+        for k, frac in fractions.items():
             if frac < min_fraction:
                 continue
             iid, category, color, room_id = self.labels[k]

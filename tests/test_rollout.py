@@ -6,6 +6,7 @@ only inside a test: importing it before `sim` would make it choose GLFW, which n
 
 from __future__ import annotations
 
+import hashlib
 import json
 import math
 import os
@@ -20,7 +21,7 @@ from sim.layout import WALL_HEIGHT
 from sim.mjcf import CAMERA_PRESETS, vertical_fov
 from sim.planning import VIEW_RADIUS
 from sim.records import Episode, Pose
-from sim.rollout import RolloutConfig, Scene, make_specs, run_expert
+from sim.rollout import RolloutConfig, Scene, make_specs, release_scenes, rollout_episodes, run_expert
 from sim.tasks import MIN_START_DISTANCE
 from sim.world import MIN_VISIBLE_FRACTION, World
 
@@ -83,6 +84,35 @@ def test_same_seed_gives_byte_identical_frames_and_episodes_in_two_processes() -
         # the hash sees the seed: another episode seed in the same apartment gives other episodes
         assert other[task]["episode"] != first[task]["episode"], f"{task}: seed does not change the episode"
         assert other[task]["frames"] != first[task]["frames"], f"{task}: seed does not change the frames"
+
+
+def _digest(episodes: list[Episode]) -> str:
+    whole = hashlib.sha256()
+    for ep in episodes:
+        whole.update(repr((ep.episode_id, ep.instruction, ep.start, ep.goal, ep.info)).encode())
+        for s in ep.steps:
+            for array in (s.rgb, s.depth, s.trajectory):
+                whole.update(array.tobytes())
+            whole.update(repr((s.pose, s.stop, s.facts)).encode())
+    return whole.hexdigest()
+
+
+def test_a_kept_scene_rolls_out_what_a_fresh_one_does(monkeypatch) -> None:
+    """Rollouts keep their scene for the next call in the same apartment: what ran in it before (people dressed,
+    goal photos taken) must not show in the episodes."""
+    release_scenes()
+    fresh = _digest(list(rollout_episodes(SCENE_SEED, "track", 1, seed=0, rollout=CFG, task_split="dt")))
+    builds = []
+    build = Scene.build.__func__
+    monkeypatch.setattr(Scene, "build", classmethod(lambda cls, *a, **k: builds.append(a) or build(cls, *a, **k)))
+    list(rollout_episodes(SCENE_SEED, "track", 1, seed=1, rollout=CFG, task_split="at"))
+    list(rollout_episodes(SCENE_SEED, "imagenav", 1, seed=0, rollout=CFG))
+    again = _digest(list(rollout_episodes(SCENE_SEED, "track", 1, seed=0, rollout=CFG, task_split="dt")))
+    assert builds == [], "the kept scene was not reused"
+    assert again == fresh
+    list(rollout_episodes(SCENE_SEED + 1, "ovon", 1, seed=0, rollout=CFG))  # another apartment: built afresh
+    assert len(builds) == 1
+    release_scenes()
 
 
 # --- in-process record checks --------------------------------------------------------------------------------
