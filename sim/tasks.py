@@ -160,21 +160,28 @@ def _walk_path(rng: np.random.Generator, grid: NavGrid, reachable: np.ndarray, s
     not double back on the last one: people who turn around walk into whoever follows them."""
     cells = np.argwhere(reachable)
     route = np.asarray(start, dtype=float)[None, :]
+    # one field from the route's end serves every candidate goal (the graph is undirected), and every leg until
+    # the route grows: a leg that finds no goal leaves the end where it was
+    from_here: Field | None = None
+    arriving: np.ndarray | None = None  # the heading the route arrives at its end with
     for _ in range(legs):
-        here, from_here = route[-1], None
+        here = route[-1]
         for _attempt in range(20):
             r, c = cells[int(rng.integers(len(cells)))]
             goal = grid.point(int(r), int(c))
             if math.hypot(goal[0] - here[0], goal[1] - here[1]) < 3.0:
                 continue
-            if from_here is None:  # one field per leg serves every candidate goal (the graph is undirected)
+            if from_here is None:
                 from_here = grid.field(np.array([grid.cell(float(here[0]), float(here[1]))]), expert=True)
             leg = grid.path(from_here, *goal)[::-1]
             if len(leg) < 2:
                 continue
             leg = smooth_path(grid, leg)
-            if len(route) == 1 or float(_heading(route, True) @ _heading(leg, False)) > -0.2:
+            if len(route) > 1 and arriving is None:
+                arriving = _heading(route, True)
+            if len(route) == 1 or float(arriving @ _heading(leg, False)) > -0.2:
                 route = np.concatenate([route, leg[1:]])
+                from_here = arriving = None
                 break
     return route
 
