@@ -20,7 +20,7 @@ import re
 import zlib
 from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
-from dataclasses import dataclass, field, replace
+from dataclasses import dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -60,6 +60,15 @@ class AuditError(ValueError):
     """A directory, file or option the audit cannot use (one line for the user)."""
 
 
+def _read_group(shard: Path, group: int, columns: list[str]) -> pa.Table:
+    """One row group's columns, on this thread: a row group is small, and reader threads each keep an allocator
+    arena whose high-water mark would show in the peak."""
+    try:
+        return pq.ParquetFile(shard).read_row_group(group, columns=columns, use_threads=False)
+    except (pa.ArrowInvalid, OSError) as error:
+        raise AuditError(f"{shard}: cannot read Parquet ({str(error).splitlines()[0]})") from None
+
+
 class Rows(Sequence[dict[str, Any]]):
     """A build's step rows without images, in shard order, read one row group at a time: random access keeps the
     last group read, iteration streams the groups in order, so memory is bounded by a row group however large the
@@ -81,6 +90,7 @@ class Rows(Sequence[dict[str, Any]]):
                 total += rows
         self._len = total
         self._cache: tuple[int, list[dict[str, Any]]] | None = None
+        self._cell: tuple[int, str, pa.Array] | None = None  # the last row group's column read by `cell`
 
     def __len__(self) -> int:
         return self._len
@@ -89,10 +99,7 @@ class Rows(Sequence[dict[str, Any]]):
         if columns is None and self._cache is not None and self._cache[0] == k:
             return self._cache[1]
         shard, group, first = self._groups[k]
-        try:
-            rows = pq.ParquetFile(shard).read_row_group(group, columns=columns or self.columns).to_pylist()
-        except (pa.ArrowInvalid, OSError) as error:
-            raise AuditError(f"{shard}: cannot read Parquet ({str(error).splitlines()[0]})") from None
+        rows = _read_group(shard, group, columns or self.columns).to_pylist()
         for j, row in enumerate(rows):
             row["_shard"], row["_row"] = shard, first + j
         if columns is None:
@@ -110,6 +117,14 @@ class Rows(Sequence[dict[str, Any]]):
     def __iter__(self) -> Iterator[dict[str, Any]]:
         return self.stream()
 
+    def cell(self, index: int, column: str) -> Any:
+        """Row `index`'s value in a column the rows leave out (the frame), reading only its row group."""
+        k = bisect.bisect_right(self._starts, index) - 1
+        if self._cell is None or self._cell[:2] != (k, column):
+            shard, group, _ = self._groups[k]
+            self._cell = (k, column, _read_group(shard, group, [column]).column(column))
+        return self._cell[2][index - self._starts[k]].as_py()
+
     def stream(self, columns: list[str] | None = None) -> Iterator[dict[str, Any]]:
         """Every row in order, one row group in memory at a time; `columns` reads only those (faster passes)."""
         for k in range(len(self._groups)):
@@ -126,12 +141,14 @@ class Episodes:
         keys, where = [], []
         self._starts: list[list[int]] = []  # per shard: the index of each row group's first row
         for k, shard in enumerate(self._shards):
-            ids = _read_parquet(shard, EPISODE_COLUMNS, read=["episode_id"]).column("episode_id").to_pylist()
-            keys.append(np.fromiter((hash64(i) for i in ids), dtype=np.uint64, count=len(ids)))
-            where.append((np.uint64(k) << np.uint64(32)) | np.arange(len(ids), dtype=np.uint64))
-            meta = pq.ParquetFile(shard).metadata
-            self._starts.append(np.cumsum([0] + [meta.row_group(g).num_rows for g in range(meta.num_row_groups)])
-                                .tolist()[:-1])
+            _require(shard, EPISODE_COLUMNS)
+            parquet = pq.ParquetFile(shard)
+            sizes = [parquet.metadata.row_group(g).num_rows for g in range(parquet.metadata.num_row_groups)]
+            self._starts.append(np.cumsum([0, *sizes]).tolist()[:-1])
+            for group in range(len(sizes)):  # one row group's ids at a time
+                ids = parquet.read_row_group(group, columns=["episode_id"]).column("episode_id").to_pylist()
+                keys.append(np.fromiter((hash64(i) for i in ids), dtype=np.uint64, count=len(ids)))
+            where.append((np.uint64(k) << np.uint64(32)) | np.arange(sum(sizes), dtype=np.uint64))
         order = np.argsort(np.concatenate(keys) if keys else np.empty(0, dtype=np.uint64), kind="stable")
         self._keys = (np.concatenate(keys) if keys else np.empty(0, dtype=np.uint64))[order]
         self._where = (np.concatenate(where) if where else np.empty(0, dtype=np.uint64))[order]
@@ -168,18 +185,24 @@ class Episodes:
     def _row(self, k: int, index: int) -> dict[str, Any]:
         group = bisect.bisect_right(self._starts[k], index) - 1
         if self._group is None or self._group[:2] != (k, group):
-            rows = pq.ParquetFile(self._shards[k]).read_row_group(group, columns=EPISODE_COLUMNS).to_pylist()
+            rows = _read_group(self._shards[k], group, EPISODE_COLUMNS).to_pylist()
             for j, row in enumerate(rows):
                 row["_shard"], row["_row"] = self._shards[k], self._starts[k][group] + j
             self._group = (k, group, rows)
         return self._group[2][index - self._starts[k][group]]
 
+    def cell(self, episode_id: str, column: str) -> Any:
+        """The episode's value in a column the index leaves out (the goal photo), reading only its row group."""
+        row = self[episode_id]
+        k = self._shards.index(row["_shard"])
+        group = bisect.bisect_right(self._starts[k], row["_row"]) - 1
+        return _read_group(row["_shard"], group, [column]).column(column)[row["_row"] - self._starts[k][group]].as_py()
+
     def stream(self, columns: list[str]) -> Iterator[dict[str, Any]]:
         """Every episode row in file order, `columns` only, one row group at a time."""
-        for shard in self._shards:
-            parquet = pq.ParquetFile(shard)
-            for group in range(parquet.metadata.num_row_groups):
-                yield from parquet.read_row_group(group, columns=columns).to_pylist()
+        for shard, starts in zip(self._shards, self._starts, strict=True):
+            for group in range(len(starts)):
+                yield from _read_group(shard, group, columns).to_pylist()
 
 
 LEDGER_BLOCK = 20_000  # drop entries held at once; a larger ledger is joined to the rows in several passes
@@ -197,7 +220,6 @@ class Dataset:
     episodes: Episodes
     ledger_entries: int
     has_visible: bool  # shards carry the per-step visible categories (builds before it cannot be grounded)
-    _images: tuple[Path, pa.ChunkedArray] | None = field(default=None, repr=False)
 
     @property
     def name(self) -> str:
@@ -231,11 +253,8 @@ class Dataset:
             yield pending
 
     def image_bytes(self, index: int) -> bytes:
-        """JPEG bytes of row `index`'s frame, reading one shard's image column at a time."""
-        row = self.rows[index]
-        if self._images is None or self._images[0] != row["_shard"]:
-            self._images = (row["_shard"], pq.read_table(row["_shard"], columns=["image"]).column("image"))
-        return self._images[1][row["_row"]].as_py()["bytes"]
+        """JPEG bytes of row `index`'s frame, reading only its row group's image column."""
+        return self.rows.cell(index, "image")["bytes"]
 
     def with_text(self, view: AnnotationView) -> AnnotationView:
         """A view with its reasoning and summary (the audit keeps kept views without them)."""
@@ -246,9 +265,8 @@ class Dataset:
 
     def goal_image(self, episode_id: str) -> bytes | None:
         """JPEG bytes of an image-goal episode's goal photo (stored once per episode), else None."""
-        episode = self.episodes[episode_id]
-        image = pq.read_table(episode["_shard"], columns=["goal_image"]).column("goal_image")[episode["_row"]]
-        return None if not image.is_valid else image.as_py()["bytes"]
+        image = self.episodes.cell(episode_id, "goal_image")
+        return None if image is None else image["bytes"]
 
     def history(self, index: int, frames: int) -> list[int]:
         """Row indices of the last `frames` steps of the row's episode up to and including it, oldest first."""
@@ -275,16 +293,12 @@ def _columns(path: Path) -> set[str]:
         raise AuditError(f"{path}: cannot read Parquet ({str(error).splitlines()[0]})") from None
 
 
-def _read_parquet(path: Path, columns: list[str], read: list[str] | None = None) -> pa.Table:
-    """The `read` columns (default: all of `columns`) of a shard that must have every one of `columns`."""
+def _require(path: Path, columns: list[str]) -> None:
+    """AuditError unless the shard has every one of `columns`."""
     present = _columns(path)
     missing = [c for c in columns if c not in present]
     if missing:
         raise AuditError(f"{path}: not a navdata shard (no column {missing[0]!r})")
-    try:
-        return pq.read_table(path, columns=read or columns)
-    except (pa.ArrowInvalid, OSError) as error:
-        raise AuditError(f"{path}: cannot read Parquet ({str(error).splitlines()[0]})") from None
 
 
 def read_build(path: str | Path) -> Dataset:
@@ -314,11 +328,13 @@ def read_build(path: str | Path) -> Dataset:
     columns = STEP_COLUMNS + ([VISIBLE_COLUMN] if has_visible else [])
     rows = Rows(step_files, columns)
     episodes = Episodes(sorted((root / EPISODES_DIR).glob("*.parquet")))
-    for shard in step_files:  # one column of one shard at a time
-        ids = _read_parquet(shard, columns, read=["episode_id"]).column("episode_id").unique().to_pylist()
-        unknown = sorted(i for i in ids if i not in episodes)
-        if unknown:
-            raise AuditError(f"{root}: episode {unknown[0]} has steps but no row in {EPISODES_DIR}/")
+    for shard in step_files:
+        _require(shard, columns)
+    last = None
+    for row in rows.stream(["episode_id"]):  # one row group of one column at a time
+        if row["episode_id"] != last and row["episode_id"] not in episodes:
+            raise AuditError(f"{root}: episode {row['episode_id']} has steps but no row in {EPISODES_DIR}/")
+        last = row["episode_id"]
     return Dataset(root, manifest, scenes, rows, episodes, _count_ledger(root / LEDGER), has_visible)
 
 
