@@ -32,6 +32,9 @@ from sim.config import RolloutConfig
 from sim.records import Episode
 
 T = TypeVar("T")
+# unit part files live until assembly copies their rows into the shards (zstd): lz4 writes and reads them about 4x
+# and 2x faster than zstd, at about the same size (most of a row is its JPEG frame)
+UNIT_COMPRESSION = "lz4"
 
 
 class EpisodeSource(Protocol):
@@ -248,7 +251,7 @@ def run_unit(job: UnitJob) -> dict[str, Any]:
     episode_rows: list[tuple[str, int]] = []
     episodes: list[dict[str, Any]] = []
     quality = recipe.shards.jpeg_quality
-    with atomic_path(paths.steps) as tmp, pq.ParquetWriter(tmp, STEP_SCHEMA, compression="zstd") as writer:
+    with atomic_path(paths.steps) as tmp, pq.ParquetWriter(tmp, STEP_SCHEMA, compression=UNIT_COMPRESSION) as writer:
         write_seconds = 0.0
         for item in stream:
             write_started = time.perf_counter()
@@ -257,7 +260,7 @@ def run_unit(job: UnitJob) -> dict[str, Any]:
             episodes.append(episode_row(item.episode, quality))
             write_seconds += time.perf_counter() - write_started
     with atomic_path(paths.episodes) as tmp:
-        pq.write_table(pa.Table.from_pylist(episodes, schema=EPISODE_SCHEMA), tmp, compression="zstd")
+        pq.write_table(pa.Table.from_pylist(episodes, schema=EPISODE_SCHEMA), tmp, compression=UNIT_COMPRESSION)
     write_text_atomic(paths.ledger, "".join(json.dumps(d, sort_keys=True) + "\n" for d in drops))
     if len(episode_rows) != unit.count:
         raise RuntimeError(f"unit {unit.unit_id}: the simulator gave {len(episode_rows)} of {unit.count} episodes")
