@@ -80,6 +80,7 @@ class PostTrainSpec:
     rl_clip: float = 0.2  # PPO's epsilon
     rl_max_std: float = 0.05  # cap on the trajectory Gaussian's std when sampling and in the PPO log-probabilities
     rl_batch_size: int = 0  # RL rows per micro-batch beside the SFT rows (0: the checkpoint's batch size)
+    rl_kl: float = 0.0  # REINFORCE++'s per-step KL penalty to the loop's starting checkpoint (about 0.01); 0: none
 
     def __post_init__(self) -> None:
         if self.steps_per_round < 1:
@@ -92,6 +93,8 @@ class PostTrainSpec:
             raise ValueError("rl_max_std: must be > 0")
         if self.rl_batch_size < 0:
             raise ValueError("rl_batch_size: must be >= 0")
+        if self.rl_kl < 0.0:
+            raise ValueError("rl_kl: must be >= 0 (0: no KL penalty; REINFORCE++: about 0.01)")
 
 
 @dataclass(frozen=True)
@@ -256,18 +259,22 @@ def _prepare_run(run: Path, parent: Path) -> None:
     staging.replace(run)
 
 
-def post_train(parent: Path, data: list[str], run: Path, spec: PostTrainSpec, progress: bool,
+def post_train(parent: Path, data: list[str], run: Path, spec: LoopSpec, progress: bool,
                rl_data: list[str] | None = None) -> Path:
-    """Post-training from `parent` (weights, optimiser, schedule, tokenizer) for `spec.steps_per_round` more steps:
-    SFT, plus the RL term on the learner steps of `rl_data` when given."""
+    """Post-training from `parent` (weights, optimiser, schedule, tokenizer) for `spec.train.steps_per_round` more
+    steps: SFT, plus the RL term on the learner steps of `rl_data` when given (its KL penalty against the loop's
+    starting checkpoint)."""
     from trainers.config import RLConfig, from_dict
     from trainers.train import train
 
     meta = json.loads((parent / "config.json").read_text())
     cfg = from_dict(meta["train_config"])
-    rl = RLConfig(spec.rl_lambda if rl_data else 0.0, spec.rl_clip, spec.rl_max_std, spec.rl_batch_size)
-    cfg = type(cfg)(**{**cfg.__dict__, "max_steps": int(meta["step"]) + spec.steps_per_round,
-                       "time_budget_min": 0.0, "train_episodes": spec.episodes_per_source, "rl": rl})
+    post = spec.train
+    rl = RLConfig(post.rl_lambda if rl_data else 0.0, post.rl_clip, post.rl_max_std, post.rl_batch_size,
+                  kl=post.rl_kl if rl_data else 0.0, reference=str(_checkpoint(spec.start)) if post.rl_kl else "",
+                  gamma=spec.collect.rewards.gamma)
+    cfg = type(cfg)(**{**cfg.__dict__, "max_steps": int(meta["step"]) + post.steps_per_round,
+                       "time_budget_min": 0.0, "train_episodes": post.episodes_per_source, "rl": rl})
     _prepare_run(run, parent)
     try:
         train(cfg, data, run, progress=progress, rl_data=rl_data or ())
@@ -375,7 +382,7 @@ def _round(spec: LoopSpec, recipe: Any, checkpoint: Path, folder: Path, r: int, 
     data = [*spec.data, *buffers, *([str(collected_dir)] if kept else [])]
     rl_steps = sum(f.get("rl_steps", 0) for f in collected["by_task"].values())
     rl_data = [str(collected_dir)] if spec.sampling and rl_steps else None  # this round's on-policy steps only
-    new_checkpoint = post_train(checkpoint, data, folder / "train", spec.train, progress, rl_data)
+    new_checkpoint = post_train(checkpoint, data, folder / "train", spec, progress, rl_data)
     summary = {"round": r, "checkpoint": str(new_checkpoint), "parent_checkpoint": str(checkpoint),
                "eval": evaluation["figures"],
                "collected": collected,

@@ -12,7 +12,7 @@ import torch
 from sim.collect import RewardRules, SampledAction, Supervisor, TakeoverRules, trace_episode
 from sim.evaluate import Evaluator, ExpertPolicy
 from sim.rollout import RolloutConfig, Scene, make_specs
-from trainers.rl import normalised_advantages, ppo_clip, split_outputs, trajectory_log_prob
+from trainers.rl import discounted_to_episode_end, normalised_advantages, ppo_clip, split_outputs, trajectory_log_prob
 
 CFG = RolloutConfig(width=64, height=64)
 K = 15
@@ -38,6 +38,15 @@ def test_advantages_are_returns_normalised_over_the_batch() -> None:
     assert a.tolist() == pytest.approx([-1.5 / math.sqrt(1.25), -0.5 / math.sqrt(1.25), 0.5 / math.sqrt(1.25),
                                         1.5 / math.sqrt(1.25)], rel=1e-5)
     assert normalised_advantages(np.full(3, 7.0)).tolist() == [0.0, 0.0, 0.0]  # no signal, no push
+
+
+def test_the_kl_penalty_is_carried_back_along_each_episode_in_step_order() -> None:
+    # two episodes interleaved and out of step order; gamma 0.5: a's steps 1, 2, 3 hold 1, 2, 4; b's 1, 2 hold 8, 16
+    values = np.array([4.0, 8.0, 1.0, 16.0, 2.0])
+    episodes = np.array(["a", "b", "a", "b", "a"], dtype=object)
+    steps = np.array([3, 1, 1, 2, 2])
+    out = discounted_to_episode_end(values, episodes, steps, gamma=0.5)
+    assert out.tolist() == [4.0, 8.0 + 0.5 * 16.0, 1.0 + 0.5 * 2.0 + 0.25 * 4.0, 16.0, 2.0 + 0.5 * 4.0]
 
 
 def test_log_prob_of_the_head_with_its_std_capped() -> None:

@@ -73,9 +73,28 @@ def test_post_training_logs_the_rl_parts_and_mixes_them_by_lambda(rl_round) -> N
     assert config["train_config"]["rl"]["lam"] == LAMBDA
 
 
+def test_the_kl_penalty_is_against_the_loops_starting_checkpoint(start, tmp_path: Path) -> None:  # noqa: F811
+    nav, checkpoint = start
+    spec_path = _spec(tmp_path / "loop.yaml", nav, checkpoint, rounds=2,
+                      train={"steps_per_round": 2, "rl_lambda": LAMBDA, "rl_batch_size": 2, "rl_kl": 0.1})
+    report = run_loop(*load_loop(spec_path), tmp_path / "out", progress=False)
+    figures = []
+    for r in (0, 1):
+        saved = json.loads((tmp_path / f"out/round-0{r}/train/rl_reference.json").read_text())
+        k1 = np.array(saved["old_log_prob"], np.float64) - np.array(saved["ref_log_prob"], np.float64)
+        assert report["rounds"][r]["rl"]["rl_kl"] == pytest.approx(k1.mean(), abs=1e-4)
+        figures.append(np.abs(k1).max())
+        config = json.loads((Path(report["rounds"][r]["checkpoint"]) / "config.json").read_text())
+        assert config["train_config"]["rl"]["kl"] == 0.1
+        assert Path(config["train_config"]["rl"]["reference"]) == checkpoint.resolve()
+    # round 0 starts from the reference itself (k1 = 0); round 1 from weights post-trained away from it
+    assert figures[0] < 1e-3 < figures[1]
+
+
 @pytest.mark.parametrize(("train", "collect", "message"), [
     ({"rl_lambda": 1.5}, {}, "rl_lambda: must be in [0, 1]"),
     ({"rl_lambda": 0.01, "rl_clip": 0.0}, {}, "rl_clip: must be in (0, 1)"),
+    ({"rl_lambda": 0.01, "rl_kl": -0.5}, {}, "rl_kl: must be >= 0"),
     ({"rl_lambda": 0.01}, {"mode": "expert"}, "needs collect.mode hybrid or naive"),
     ({}, {"rewards": {"gamma": 2.0}}, "gamma: must be in [0, 1]"),
 ])

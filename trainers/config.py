@@ -57,6 +57,15 @@ class RLConfig:
     clip: float = 0.2  # PPO's epsilon
     max_std: float = 0.05  # metres (radians for theta): the trajectory Gaussian's std is capped here
     batch_size: int = 0  # RL rows per micro-batch beside the SFT ones (0: batch_size)
+    kl: float = 0.0  # REINFORCE++'s per-step KL penalty to the reference policy (k1 estimator; about 0.01); 0: none
+    reference: str = ""  # with kl > 0: the reference policy's checkpoint (the loop's starting checkpoint)
+    gamma: float = 1.0  # the returns' discount, which carries the KL penalty back along each episode
+
+    def hashed(self) -> dict[str, Any]:
+        """What of the term decides the weights; without the KL penalty its fields are left out, so earlier RL
+        configs hash as they did before it existed."""
+        data = asdict(self)
+        return data if self.kl else {k: v for k, v in data.items() if k not in ("kl", "reference", "gamma")}
 
 
 @dataclass
@@ -94,6 +103,8 @@ class TrainConfig:
         term the RL settings are left out, so SFT configs hash as they did before the term existed."""
         data = {k: v for k, v in asdict(self).items() if k not in ignore and (k != "rl" or self.rl.lam)
                 and (k not in _STREAM_FIELDS or self.streaming)}  # local runs hash as before streaming existed
+        if "rl" in data:
+            data["rl"] = self.rl.hashed()
         return hashlib.sha256(json.dumps(data, sort_keys=True).encode()).hexdigest()[:16]
 
 
@@ -190,6 +201,8 @@ def validate(cfg: TrainConfig) -> TrainConfig:
         (0.0 <= cfg.rl.lam <= 1.0, "rl.lam must be within 0..1"),
         (0.0 < cfg.rl.clip < 1.0 and cfg.rl.max_std > 0, "rl.clip must be within (0, 1) and rl.max_std > 0"),
         (cfg.rl.batch_size >= 0, "rl.batch_size must be >= 0"),
+        (cfg.rl.kl >= 0 and (not cfg.rl.kl or cfg.rl.reference), "rl.kl must be >= 0, and > 0 needs rl.reference"),
+        (0.0 <= cfg.rl.gamma <= 1.0, "rl.gamma must be within 0..1"),
     ]
     for ok, message in checks:
         if not ok:

@@ -13,6 +13,9 @@
   The behaviour log-probability recorded at collection (`rl_log_prob`) is not used as logp_old because the shards
   hold JPEG frames: the compact model's mean moves about 0.1 m between the raw frame it drove on and its JPEG, a
   log-ratio of about 50 at std 0.05 with no weight changed (every ratio clipped). The gap is logged beside the term.
+- KL penalty (`rl.kl` > 0), REINFORCE++'s: each step's reward less kl * (logp_old - logp_ref), the k1 estimate
+  against a reference policy (the loop's starting checkpoint, replayed on the same inputs), carried back along the
+  episode like the rewards, before the advantages are normalised.
 """
 
 from __future__ import annotations
@@ -20,7 +23,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
@@ -56,6 +59,18 @@ def normalised_advantages(returns: np.ndarray) -> np.ndarray:
     """REINFORCE++: returns minus their batch mean, over their batch std (no critic)."""
     returns = np.asarray(returns, np.float64)
     return ((returns - returns.mean()) / (returns.std() + 1e-8)).astype(np.float32)
+
+
+def discounted_to_episode_end(values: np.ndarray, episodes: np.ndarray, steps: np.ndarray, gamma: float
+                              ) -> np.ndarray:
+    """sum_k gamma^k values[t + k] over each row's later rows of the same episode (in step order), as the returns
+    are summed over the learner's driven steps."""
+    out = np.zeros(len(values), np.float64)
+    running, current = 0.0, None
+    for i in reversed(np.lexsort((steps, episodes))):
+        running = float(values[i]) + (gamma * running if episodes[i] == current else 0.0)
+        current, out[i] = episodes[i], running
+    return out
 
 
 def ppo_clip(log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantage: torch.Tensor, clip: float
@@ -121,40 +136,60 @@ class RLDataset(Dataset):
             if missing:
                 raise ValueError(f"rl_data {source.path}: shards lack columns {', '.join(missing)} (not collected "
                                  "by a sampling learner)")
-            rl = table.select_columns(list(RL_COLUMNS)).to_pandas()
+            rl = table.select_columns([*RL_COLUMNS, "episode_id", "step"]).to_pandas()
             has = rl["rl_log_prob"].notna().to_numpy()
             views[i] = _LearnerView(source, rl, np.intersect1d(source.rows, np.flatnonzero(has)))
         self.nav = NavDataset(views, nav.cfg, nav.prompts.tokenizer, nav.full_side, nav.features)
         if not len(self.nav):
             raise ValueError("rl.lam > 0 but rl_data holds no rows with an RL record (rl_log_prob)")
-        returns = np.array([views[s].rl["rl_return"].iloc[r] for s, r in self.nav.items], np.float64)
-        self.behaviour_log_prob = np.array([views[s].rl["rl_log_prob"].iloc[r] for s, r in self.nav.items],
-                                           np.float32)
-        self.old_log_prob = self.behaviour_log_prob  # until `set_reference`
-        self.advantage = normalised_advantages(returns)
+        def column(name: str, dtype: Any) -> np.ndarray:
+            return np.array([views[s].rl[name].iloc[r] for s, r in self.nav.items], dtype)
 
-    def set_reference(self, path: Path, model: torch.nn.Module, max_std: float, batch_size: int, autocast: Any,
-                      write: bool) -> dict[str, float]:
+        self.returns = column("rl_return", np.float64)
+        self.episodes, self.steps = column("episode_id", object), column("step", np.int64)
+        self.behaviour_log_prob = column("rl_log_prob", np.float32)
+        self.old_log_prob = self.behaviour_log_prob  # until `set_reference`
+        self.advantage = normalised_advantages(self.returns)
+
+    def log_probs(self, model: torch.nn.Module, max_std: float, batch_size: int, autocast: Any) -> np.ndarray:
+        """`model`'s log-probability of every row's driven trajectory, on the published inputs."""
+        values: list[float] = []
+        with torch.no_grad(), autocast:
+            for start in range(0, len(self), batch_size):
+                batch = rl_collate([self[i] for i in range(start, min(len(self), start + batch_size))])
+                out = model(batch)
+                values += trajectory_log_prob(out["mean"].float(), out["log_std"].float(),
+                                              batch["trajectory"].to(out["mean"].device), max_std).tolist()
+        return np.asarray(values, np.float32)
+
+    def set_reference(self, path: Path, model: torch.nn.Module, cfg: RLConfig, batch_size: int, autocast: Any,
+                      write: bool, reference_model: Callable[[], torch.nn.Module] | None = None
+                      ) -> dict[str, float]:
         """logp_old: the starting weights' log-probabilities of the driven trajectories, read from `path` or
-        computed now (before any step of the run) and, where `write`, saved there; returns the gap to the recorded
-        behaviour log-probabilities."""
+        computed now (before any step of the run) and, where `write`, saved there; with the KL penalty also the
+        reference policy's (`reference_model()`), which reshape the advantages. Returns the gap to the recorded
+        behaviour log-probabilities (and the mean k1 estimate)."""
         if path.is_file():
-            self.old_log_prob = np.asarray(json.loads(path.read_text())["old_log_prob"], np.float32)
+            saved = json.loads(path.read_text())
         else:
-            values = []
-            with torch.no_grad(), autocast:
-                for start in range(0, len(self), batch_size):
-                    batch = rl_collate([self[i] for i in range(start, min(len(self), start + batch_size))])
-                    out = model(batch)
-                    values += trajectory_log_prob(out["mean"].float(), out["log_std"].float(),
-                                                  batch["trajectory"].to(out["mean"].device), max_std).tolist()
-            self.old_log_prob = np.asarray(values, np.float32)
+            saved = {"old_log_prob": self.log_probs(model, cfg.max_std, batch_size, autocast).tolist()}
+            if cfg.kl:
+                if reference_model is None:
+                    raise ValueError("rl.kl > 0 needs the reference policy")
+                saved["ref_log_prob"] = self.log_probs(reference_model(), cfg.max_std, batch_size, autocast).tolist()
             if write:
                 tmp = path.with_name(path.name + ".tmp")
-                tmp.write_text(json.dumps({"old_log_prob": self.old_log_prob.tolist()}))
+                tmp.write_text(json.dumps(saved))
                 tmp.replace(path)
+        self.old_log_prob = np.asarray(saved["old_log_prob"], np.float32)
         gap = np.abs(self.old_log_prob.astype(np.float64) - self.behaviour_log_prob)
-        return {"rl_rows": len(self), "rl_behaviour_gap": round(float(gap.mean()), 4)}
+        figures = {"rl_rows": len(self), "rl_behaviour_gap": round(float(gap.mean()), 4)}
+        if cfg.kl:
+            k1 = self.old_log_prob.astype(np.float64) - np.asarray(saved["ref_log_prob"], np.float64)
+            penalty = discounted_to_episode_end(k1, self.episodes, self.steps, cfg.gamma)
+            self.advantage = normalised_advantages(self.returns - cfg.kl * penalty)
+            figures["rl_kl"] = round(float(k1.mean()), 4)
+        return figures
 
     def __len__(self) -> int:
         return len(self.nav)

@@ -281,8 +281,11 @@ def train(cfg: TrainConfig, data: Sequence[str | Path], run: str | Path, progres
         from trainers import rl
 
         rl_set = rl.RLDataset(prepared.dataset, rl.source_indices(data, rl_data))
-        reference = rl_set.set_reference(run / rl.REFERENCE, model, cfg.rl.max_std, cfg.rl.batch_size or
-                                         cfg.batch_size, autocast, write=main)
+        def reference_policy() -> torch.nn.Module:  # the KL penalty's, in the same mode as the model replayed
+            return load_checkpoint(cfg.rl.reference, device)[0].train(model.training)
+
+        reference = rl_set.set_reference(run / rl.REFERENCE, model, cfg.rl, cfg.rl.batch_size or cfg.batch_size,
+                                         autocast, write=main, reference_model=reference_policy)
         if main:
             _write_json(run / "rl.json", reference)
         rl_batches = iter(rl.make_rl_loader(cfg, rl_set, rank, world, step=state["step"]))
