@@ -54,18 +54,19 @@ def test_heavy_hitters_find_the_true_top_of_a_skewed_stream() -> None:
     assert exact.exact and exact.most_common(2) == [("a", 5), ("b", 2)]
 
 
-def test_distinct_sample_counts_singletons() -> None:
+def test_distinct_sample_counts_repeats() -> None:
     small = sk.DistinctSample(k=100)
     for key in [1, 2, 2, 3, 3, 3]:
         small.add(sk.hash64(str(key)))
-    assert small.exact and (small.distinct(), small.singletons()) == (3, 1)
+    assert small.exact and (small.distinct(), small.repeated_share()) == (3, 5 / 6)
     big = sk.DistinctSample(k=4096)
-    for i in range(50_000):  # 50k keys, every third one seen twice: 33,333 singletons
+    for i in range(50_000):  # 50k keys, every third one seen twice: 33,334 of 66,667 additions repeat a key
         for _ in range(1 + (i % 3 == 0)):
             big.add(sk.hash64(f"text {i}"))
     assert not big.exact
     assert big.distinct() == pytest.approx(50_000, rel=3 / (4096 - 2) ** 0.5)
-    assert big.singletons() == pytest.approx(33_333, rel=0.06)
+    # the ratio estimate's standard error here: 2 / (1 + 1/3)^2 x sqrt(1/3 x 2/3 / k) = 0.0083; three of them
+    assert abs(big.repeated_share() - 33_334 / 66_667) < 3 * 0.0083
 
 
 def test_distribution_is_exact_then_binned() -> None:

@@ -617,7 +617,7 @@ class _Texts:
                    for n in NGRAM_ORDERS}}
 
     def repetition(self, top: int = 5) -> dict[str, Any]:
-        repeated = self.texts - self.reuse.singletons()
+        repeated = round(self.texts * self.reuse.repeated_share())
         return {"texts": self.texts, "distinct": self.reuse.distinct(), "repeated": repeated,
                 "rate": repeated / self.texts if self.texts else 0.0, "exact": self.reuse.exact,
                 "top": [[self.first[key], c] for key, c in self.top.most_common(top) if c > 1]}

@@ -16,7 +16,7 @@ from typing import Any
 
 from navdata.audit.dataset import SAMPLE_POOL, AnnotationView, Audit, annotations, num, pct, stratum
 from navdata.audit.plots import COLOURS, bars, data_uri, histograms, step_map
-from navdata.audit.sketches import HLL_ERROR
+from navdata.audit.sketches import DISTINCT_SAMPLE, HLL_ERROR
 from sim.mjcf import CAMERA_PRESETS
 
 FIGURES_ID = "audit-figures"
@@ -403,7 +403,8 @@ def _samples_section(audits: Sequence[Audit], samples: Sequence[Sequence[Annotat
 
 _APPROX_NOTE = (f'<p class="muted">&asymp;: estimated in fixed memory, as the build is past the exact limits: '
                 f"distinct n-grams by HyperLogLog (relative standard error {HLL_ERROR:.2%}), distinct and "
-                "repeated texts from a uniform sample of 4,096 distinct texts (the k smallest hashes).</p>")
+                f"repeated texts from a uniform sample of {DISTINCT_SAMPLE:,} distinct texts (the smallest "
+                "hashes).</p>")
 
 
 def approx(value: str, exact: bool) -> str:

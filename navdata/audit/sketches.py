@@ -8,7 +8,8 @@ with a stated error past its capacity:
 - `HeavyHitters`: the most frequent keys with their counts (Misra-Gries, batched). Exact while at most 2k keys were
   seen; past that each count is short of the true count by at most `error` <= N / (k + 1).
 - `DistinctSample`: a uniform sample of k distinct keys (the k smallest hashes, bottom-k) with exact counts, which
-  gives the distinct count (KMV, relative standard error 1 / sqrt(k - 2)) and the share of keys seen once.
+  gives the distinct count (KMV, relative standard error 1 / sqrt(k - 2) = 0.78 % at k = 2^14; never above the
+  number of keys added) and the share of additions whose key came more than once.
 - `Distribution`: exact counts of values while at most `exact_values` distinct ones were seen, then fixed-width bins
   (quantiles to within half a bin); count, mean, min and max stay exact.
 
@@ -31,6 +32,7 @@ HLL_PRECISION = 14  # 2^14 registers
 HLL_ERROR = 1.04 / math.sqrt(1 << HLL_PRECISION)  # relative standard error of a dense estimate: 0.81 %
 SPARSE_LIMIT = 1 << 16  # exact hashes held (8 bytes each, 512 KiB) before switching to registers
 _Q = 64 - HLL_PRECISION  # hash bits left for the rank
+DISTINCT_SAMPLE = 1 << 14  # distinct keys a DistinctSample holds
 _GOLDEN = np.uint64(0x9E3779B97F4A7C15)
 _TOKEN_CACHE_LIMIT = 1 << 16
 
@@ -188,13 +190,15 @@ class DistinctSample:
     whose hash is among the k smallest at the end was held from its first occurrence on. Exact while at most k
     distinct keys were seen."""
 
-    def __init__(self, k: int = 4096) -> None:
+    def __init__(self, k: int = DISTINCT_SAMPLE) -> None:
         self.k = k
+        self.n = 0  # keys added, repeats included: no estimate may exceed it
         self.counts: dict[int, int] = {}
         self._heap: list[int] = []  # -hash of each held key: the largest held hash on top
         self.exact = True
 
     def add(self, h: int) -> None:
+        self.n += 1
         if h in self.counts:
             self.counts[h] += 1
         elif len(self.counts) < self.k:
@@ -211,12 +215,14 @@ class DistinctSample:
         """Distinct keys seen (KMV estimate (k - 1) / largest held hash, once not exact)."""
         if self.exact:
             return len(self.counts)
-        return round((self.k - 1) * 2.0**64 / -self._heap[0])
+        return min(self.n, round((self.k - 1) * 2.0**64 / -self._heap[0]))
 
-    def singletons(self) -> int:
-        """Keys seen exactly once (the distinct count times the sample's share of them, once not exact)."""
-        once = sum(c == 1 for c in self.counts.values())
-        return once if self.exact else round(self.distinct() * once / len(self.counts))
+    def repeated_share(self) -> float:
+        """The share of added keys whose key was added more than once: over the held keys' exact counts, a ratio
+        estimate from a uniform sample of distinct keys once not exact (standard error of the order of
+        sqrt(p (1 - p) / k), 0.4 percentage points at k = 2^14), so the distinct count's error does not enter it."""
+        total = sum(self.counts.values())
+        return sum(c for c in self.counts.values() if c > 1) / total if total else 0.0
 
 
 class Distribution:
