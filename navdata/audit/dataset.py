@@ -146,7 +146,7 @@ class Episodes:
             sizes = [parquet.metadata.row_group(g).num_rows for g in range(parquet.metadata.num_row_groups)]
             self._starts.append(np.cumsum([0, *sizes]).tolist()[:-1])
             for group in range(len(sizes)):  # one row group's ids at a time
-                ids = parquet.read_row_group(group, columns=["episode_id"]).column("episode_id").to_pylist()
+                ids = _read_group(shard, group, ["episode_id"]).column("episode_id").to_pylist()
                 keys.append(np.fromiter((hash64(i) for i in ids), dtype=np.uint64, count=len(ids)))
             where.append((np.uint64(k) << np.uint64(32)) | np.arange(sum(sizes), dtype=np.uint64))
         order = np.argsort(np.concatenate(keys) if keys else np.empty(0, dtype=np.uint64), kind="stable")
@@ -538,8 +538,7 @@ def _annotation_figures(ds: Dataset) -> tuple[dict[str, Any], dict[tuple[str, st
     figures = {
         "drops": {"annotations": selected, "dropped": dropped, "rate": _rate(dropped, selected),
                   "by_filter": dict(by_filter.most_common()),
-                  "by_reason": [{"filter": f, "reason": r, "count": n} for (f, r), n in drops.most_common()],
-                  "reasons": Counter(r for (_, r) in drops.elements())},
+                  "by_reason": [{"filter": f, "reason": r, "count": n} for (f, r), n in drops.most_common()]},
         "agreement": {k: v.figures() for k, v in agreement.items()},
         "grounding": {k: v.figures() for k, v in grounding.items()} if ds.has_visible else None,
     }
@@ -673,7 +672,10 @@ def audit(ds: Dataset) -> Audit:
         entry["scenes"] = split_scenes[split].count()
     drops = annotated["drops"]
     selected = drops["annotations"]
-    drops["shards_agree"] = shard_reasons == drops.pop("reasons")
+    ledger_reasons: Counter[str] = Counter()
+    for entry in drops["by_reason"]:
+        ledger_reasons[entry["reason"]] += entry["count"]
+    drops["shards_agree"] = shard_reasons == ledger_reasons
     figures: dict[str, Any] = {
         "dataset": {
             "name": ds.name, "path": str(ds.root), "annotator": ds.annotator,
