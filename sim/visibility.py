@@ -90,10 +90,10 @@ def segmentation_labels(pixels: np.ndarray, scene: mujoco.MjvScene, geom_label: 
         for g in scene.geoms[: scene.ngeom]:
             if g.segid >= 0 and g.objtype == geom_type:
                 seg_label[g.segid + 1] = geom_label[g.objid]
-    if scene.ngeom < 255:  # every id colour fits in the red channel
-        return seg_label[pixels[::-1, :, 0]]
+    if scene.ngeom < 255:  # every id colour fits in the red channel; take: about 2x faster than indexing
+        return seg_label.take(pixels[::-1, :, 0])
     ids = pixels[::-1].astype(np.int32)
-    return seg_label[ids[..., 0] | (ids[..., 1] << 8) | (ids[..., 2] << 16)]
+    return seg_label.take(ids[..., 0] | (ids[..., 1] << 8) | (ids[..., 2] << 16))
 
 
 class RayGrid:
