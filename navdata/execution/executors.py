@@ -164,11 +164,11 @@ def _remote_traceback(error: BaseException) -> str:
 
 def _init_worker(driver_pid: int) -> None:
     """Worker initializer: die with the driver (a killed build leaves no worker writing into its output), and
-    headless GL with one llvmpipe thread (imports sim, which imports no MuJoCo yet)."""
+    headless GL rasterized on the rendering thread (imports sim, which imports no MuJoCo yet)."""
     die_with_parent(driver_pid)
-    from sim.gl import configure
+    from sim.gl import RASTER_THREADS, configure
 
-    configure(threads=1)
+    configure(threads=RASTER_THREADS)
 
 
 def die_with_parent(parent_pid: int) -> None:
@@ -184,8 +184,10 @@ def die_with_parent(parent_pid: int) -> None:
 
 
 def worker_env() -> dict[str, str]:
-    """Environment of every Ray worker: one llvmpipe thread per render process, headless GL."""
-    return {"LP_NUM_THREADS": "1", "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    """Environment of every Ray worker: headless GL, llvmpipe rasterizing on the rendering thread."""
+    from sim.gl import RASTER_THREADS
+
+    return {"LP_NUM_THREADS": str(RASTER_THREADS), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")

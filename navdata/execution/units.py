@@ -63,9 +63,9 @@ def rollout_config(recipe: Recipe) -> RolloutConfig:
 
 def sim_episodes(recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
     """Expert rollouts from the MuJoCo simulator."""
-    from sim.gl import configure
+    from sim.gl import RASTER_THREADS, configure
 
-    configure(threads=1)
+    configure(threads=RASTER_THREADS)
     from sim.layout import SceneConfig
     from sim.rollout import rollout_episodes
 
