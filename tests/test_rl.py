@@ -19,18 +19,26 @@ K = 15
 
 
 def test_ppo_clip_on_a_hand_worked_batch() -> None:
-    ratio = torch.tensor([1.5, 0.5, 1.1, 0.7])
+    ratio = torch.tensor([1.5, 0.5, 1.1, 0.7, 5.0])
     new = torch.log(ratio).requires_grad_()
-    advantage = torch.tensor([1.0, 1.0, -1.0, -1.0])
-    terms = ppo_clip(new, torch.zeros(4), advantage, clip=0.2)
+    advantage = torch.tensor([1.0, 1.0, -1.0, -1.0, -1.0])
+    terms = ppo_clip(new, torch.zeros(5), advantage, clip=0.2)
     # min(rA, clip(r)A): 1.5 -> 1.2 (clipped above, A > 0); 0.5 -> 0.5 (not clipped: the pessimistic side);
-    # 1.1 -> -1.1 (inside); 0.7 -> -0.8 (clipped below, A < 0)
-    assert terms["rl_loss"].item() == pytest.approx(-(1.2 + 0.5 - 1.1 - 0.8) / 4)
-    assert terms["rl_clip_frac"].item() == pytest.approx(0.75)
+    # 1.1 -> -1.1 (inside); 0.7 -> -0.8 (clipped below, A < 0); 5.0 -> -5.0, bounded by the dual clip at 3 A = -3
+    assert terms["rl_loss"].item() == pytest.approx(-(1.2 + 0.5 - 1.1 - 0.8 - 3.0) / 5)
+    assert terms["rl_clip_frac"].item() == pytest.approx(0.8)
     assert terms["rl_ratio"].item() == pytest.approx(ratio.mean().item())
     terms["rl_loss"].backward()
-    # d loss / d logp = -A r / 4 where the unclipped term is the minimum, 0 where the clipped one is
-    assert new.grad.tolist() == pytest.approx([0.0, -0.5 / 4, 1.1 / 4, 0.0])
+    # d loss / d logp = -A r / 5 where the unclipped term is the minimum, 0 where a clipped one decides
+    assert new.grad.tolist() == pytest.approx([0.0, -0.5 / 5, 1.1 / 5, 0.0, 0.0])
+
+
+def test_ppo_clip_takes_one_ratio_per_coordinate_with_the_rows_advantage() -> None:
+    # row 0 (A = 1): coordinates at ratios 1.5 and 1.0; row 1 (A = -1): 0.7 and 1.1
+    log_ratio = torch.log(torch.tensor([[1.5, 1.0], [0.7, 1.1]]))
+    terms = ppo_clip(log_ratio, torch.zeros(2, 2), torch.tensor([1.0, -1.0]), clip=0.2)
+    assert terms["rl_loss"].item() == pytest.approx(-(1.2 + 1.0 - 0.8 - 1.1) / 4)
+    assert terms["rl_clip_frac"].item() == pytest.approx(0.5)
 
 
 def test_advantages_are_returns_normalised_over_the_batch() -> None:

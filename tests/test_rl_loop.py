@@ -81,7 +81,9 @@ def test_the_kl_penalty_is_against_the_loops_starting_checkpoint(start, tmp_path
     figures = []
     for r in (0, 1):
         saved = json.loads((tmp_path / f"out/round-0{r}/train/rl_reference.json").read_text())
-        k1 = np.array(saved["old_log_prob"], np.float64) - np.array(saved["ref_log_prob"], np.float64)
+        old, ref = np.array(saved["old_log_prob"]), np.array(saved["ref_log_prob"])  # (rows, coordinates)
+        assert old.ndim == 2 and old.shape == ref.shape and old.shape[1] % 3 == 0  # (x, y, theta) per waypoint
+        k1 = (old - ref).sum(1)
         assert report["rounds"][r]["rl"]["rl_kl"] == pytest.approx(k1.mean(), abs=1e-4)
         figures.append(np.abs(k1).max())
         config = json.loads((Path(report["rounds"][r]["checkpoint"]) / "config.json").read_text())

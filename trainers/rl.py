@@ -7,7 +7,12 @@
   target text, the same history frames (dynamic FPS over the episode's steps).
 - Advantages, REINFORCE++-style: the discounted returns normalised over the whole rollout batch (the RL rows of the
   data given, i.e. one round's collection): A = (G - mean G) / std G; no critic.
-- PPO-clip: r = exp(logp_new - logp_old), L = -mean(min(r A, clip(r, 1 - eps, 1 + eps) A)). logp_old is the
+- PPO-clip per coordinate, as LLM PPO takes one ratio per token: the head's Gaussian is diagonal, so each of the
+  (n, 3) waypoint coordinates is one factor with its own ratio r = exp(logp_new - logp_old) and the step's
+  advantage; L = -mean(max(min(r A, clip(r, 1 - eps, 1 + eps) A), c A)) over rows and coordinates, the max with
+  c A (dual clip, c = 3) bounding the pessimistic side for A < 0. A joint ratio over the 24 coordinates was tried
+  first: at std 0.05 a mean moved 0.1 m by post-training makes it e^50, and in the loop experiment 98 % of ratios
+  were clipped with a mean of 4e6, their gradients eating the clipped gradient norm. logp_old is the
   starting weights' (the behaviour policy's) log-probability of the driven trajectory on the published inputs,
   computed once when the run starts and kept in the run folder (`rl_reference.json`), so a resumed run uses the same.
   The behaviour log-probability recorded at collection (`rl_log_prob`) is not used as logp_old because the shards
@@ -42,6 +47,7 @@ from trainers.policy import CheckpointPolicy
 RL_COLUMNS = ("rl_action", "rl_log_prob", "rl_return", "rl_memory", "rl_target_text")
 REFERENCE = "rl_reference.json"  # in the run folder: logp_old of every RL row
 MAX_LOG_RATIO = 20.0  # |logp_new - logp_old| is capped here so that exp() stays finite
+DUAL_CLIP = 3.0  # c of dual-clip PPO: for A < 0 the objective is at least c A, however large the ratio
 
 
 def trajectory_distribution(mean: torch.Tensor, log_std: torch.Tensor, max_std: float) -> torch.distributions.Normal:
@@ -49,10 +55,16 @@ def trajectory_distribution(mean: torch.Tensor, log_std: torch.Tensor, max_std: 
     return torch.distributions.Normal(mean, log_std.clamp(max=math.log(max_std)).exp())
 
 
+def coordinate_log_probs(mean: torch.Tensor, log_std: torch.Tensor, action: torch.Tensor, max_std: float
+                         ) -> torch.Tensor:
+    """log pi(action) of each of the (n, 3) waypoint coordinates: (B, 3n) for a (B, n, 3) batch."""
+    return trajectory_distribution(mean, log_std, max_std).log_prob(action).flatten(1)
+
+
 def trajectory_log_prob(mean: torch.Tensor, log_std: torch.Tensor, action: torch.Tensor, max_std: float
                         ) -> torch.Tensor:
     """log pi(action) summed over the (n, 3) waypoint coordinates: one value per sample of a (B, n, 3) batch."""
-    return trajectory_distribution(mean, log_std, max_std).log_prob(action).flatten(1).sum(-1)
+    return coordinate_log_probs(mean, log_std, action, max_std).sum(-1)
 
 
 def normalised_advantages(returns: np.ndarray) -> np.ndarray:
@@ -75,10 +87,14 @@ def discounted_to_episode_end(values: np.ndarray, episodes: np.ndarray, steps: n
 
 def ppo_clip(log_prob: torch.Tensor, old_log_prob: torch.Tensor, advantage: torch.Tensor, clip: float
              ) -> dict[str, torch.Tensor]:
-    """PPO's clipped objective as a loss to minimise, with the parts logged beside it."""
+    """Dual-clip PPO as a loss to minimise, with the parts logged beside it. `log_prob` and `old_log_prob` are
+    (B,) or (B, k) (k factors of one action, e.g. coordinates); `advantage` is (B,), shared by a row's factors."""
     ratio = torch.exp((log_prob - old_log_prob).clamp(-MAX_LOG_RATIO, MAX_LOG_RATIO))
     clipped = ratio.clamp(1.0 - clip, 1.0 + clip)
-    loss = -torch.min(ratio * advantage, clipped * advantage).mean()
+    advantage = advantage.reshape(-1, *([1] * (ratio.dim() - 1)))
+    objective = torch.min(ratio * advantage, clipped * advantage)
+    objective = torch.where(advantage < 0, torch.max(objective, DUAL_CLIP * advantage), objective)
+    loss = -objective.mean()
     return {"rl_loss": loss, "rl_ratio": ratio.mean().detach(),
             "rl_clip_frac": ((ratio - 1.0).abs() > clip).float().mean(), "rl_adv": advantage.mean()}
 
@@ -148,18 +164,19 @@ class RLDataset(Dataset):
         self.returns = column("rl_return", np.float64)
         self.episodes, self.steps = column("episode_id", object), column("step", np.int64)
         self.behaviour_log_prob = column("rl_log_prob", np.float32)
-        self.old_log_prob = self.behaviour_log_prob  # until `set_reference`
+        self.old_log_prob = np.zeros((len(self.nav), 0), np.float32)  # until `set_reference`
         self.advantage = normalised_advantages(self.returns)
 
     def log_probs(self, model: torch.nn.Module, max_std: float, batch_size: int, autocast: Any) -> np.ndarray:
-        """`model`'s log-probability of every row's driven trajectory, on the published inputs."""
-        values: list[float] = []
+        """`model`'s log-probability of each coordinate of every row's driven trajectory, on the published inputs:
+        (rows, 3n)."""
+        values: list[list[float]] = []
         with torch.no_grad(), autocast:
             for start in range(0, len(self), batch_size):
                 batch = rl_collate([self[i] for i in range(start, min(len(self), start + batch_size))])
                 out = model(batch)
-                values += trajectory_log_prob(out["mean"].float(), out["log_std"].float(),
-                                              batch["trajectory"].to(out["mean"].device), max_std).tolist()
+                values += coordinate_log_probs(out["mean"].float(), out["log_std"].float(),
+                                               batch["trajectory"].to(out["mean"].device), max_std).tolist()
         return np.asarray(values, np.float32)
 
     def set_reference(self, path: Path, model: torch.nn.Module, cfg: RLConfig, batch_size: int, autocast: Any,
@@ -171,6 +188,9 @@ class RLDataset(Dataset):
         behaviour log-probabilities (and the mean k1 estimate)."""
         if path.is_file():
             saved = json.loads(path.read_text())
+            if np.ndim(saved["old_log_prob"]) != 2:
+                raise ValueError(f"{path}: holds joint log-probabilities (an earlier version); post-train this "
+                                 "round again in a new folder")
         else:
             saved = {"old_log_prob": self.log_probs(model, cfg.max_std, batch_size, autocast).tolist()}
             if cfg.kl:
@@ -182,10 +202,11 @@ class RLDataset(Dataset):
                 tmp.write_text(json.dumps(saved))
                 tmp.replace(path)
         self.old_log_prob = np.asarray(saved["old_log_prob"], np.float32)
-        gap = np.abs(self.old_log_prob.astype(np.float64) - self.behaviour_log_prob)
+        old = self.old_log_prob.astype(np.float64).sum(1)  # the trajectory's: its coordinates' summed
+        gap = np.abs(old - self.behaviour_log_prob)
         figures = {"rl_rows": len(self), "rl_behaviour_gap": round(float(gap.mean()), 4)}
         if cfg.kl:
-            k1 = self.old_log_prob.astype(np.float64) - np.asarray(saved["ref_log_prob"], np.float64)
+            k1 = old - np.asarray(saved["ref_log_prob"], np.float64).sum(1)
             penalty = discounted_to_episode_end(k1, self.episodes, self.steps, cfg.gamma)
             self.advantage = normalised_advantages(self.returns - cfg.kl * penalty)
             figures["rl_kl"] = round(float(k1.mean()), 4)
@@ -195,7 +216,7 @@ class RLDataset(Dataset):
         return len(self.nav)
 
     def __getitem__(self, i: int) -> dict[str, Any]:
-        return {**self.nav[i], "old_log_prob": float(self.old_log_prob[i]), "advantage": float(self.advantage[i])}
+        return {**self.nav[i], "old_log_prob": self.old_log_prob[i], "advantage": float(self.advantage[i])}
 
 
 def source_indices(data: Sequence[str | Path], rl_data: Sequence[str | Path]) -> list[int]:
@@ -215,7 +236,7 @@ def make_rl_loader(cfg: TrainConfig, dataset: RLDataset, rank: int, world: int, 
 
 
 def rl_collate(items: Sequence[dict[str, Any]]) -> dict[str, Any]:
-    return {**collate(items), "old_log_prob": torch.tensor([it["old_log_prob"] for it in items]),
+    return {**collate(items), "old_log_prob": torch.from_numpy(np.stack([it["old_log_prob"] for it in items])),
             "advantage": torch.tensor([it["advantage"] for it in items])}
 
 
@@ -236,10 +257,11 @@ def split_outputs(out: dict[str, torch.Tensor], n: int) -> tuple[dict[str, torch
 
 
 def rl_terms(out: dict[str, torch.Tensor], batch: dict[str, Any], cfg: RLConfig) -> dict[str, torch.Tensor]:
-    """PPO-clip on the log-probability, under the current head, of the trajectories the learner drove."""
+    """PPO-clip on the log-probabilities, under the current head, of each coordinate of the trajectories the
+    learner drove."""
     device = out["mean"].device
-    log_prob = trajectory_log_prob(out["mean"].float(), out["log_std"].float(), batch["trajectory"].to(device),
-                                   cfg.max_std)
+    log_prob = coordinate_log_probs(out["mean"].float(), out["log_std"].float(), batch["trajectory"].to(device),
+                                    cfg.max_std)
     return ppo_clip(log_prob, batch["old_log_prob"].to(device), batch["advantage"].to(device), cfg.clip)
 
 
