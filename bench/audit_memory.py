@@ -2,7 +2,8 @@
 
 Builds (or reuses) the mini recipe and the same recipe with `--scale` times the apartments (128 px, as mini), then
 runs the audit on each in a fresh process and reads that process's peak RSS. A flat audit holds a bounded window of
-rows, so its peak does not follow the step count; one that keeps every row grows with it.
+rows and fixed-size accumulators (`navdata/audit/sketches.py`), so its peak does not follow the step count; one that
+keeps every row, or a record per annotation or n-gram, grows with it.
 
     python bench/audit_memory.py [--work /tmp/audit-memory] [--scale 10] [--workers 2]
 
