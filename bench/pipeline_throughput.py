@@ -35,7 +35,7 @@ from navdata.build import build
 from navdata.plan import plan_units
 from navdata.recipe import load_recipe
 from navdata.execution.units import rollout_config, sim_episodes
-from sim.rollout import Scene
+from sim.rollout import Scene, release_scenes
 
 recipe_path, scenes, frames, out = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4])
 full = load_recipe(recipe_path)
@@ -52,6 +52,7 @@ finally:
 cpu = time.process_time()
 rollout_steps = sum(len(ep.steps) for u in units for ep in sim_episodes(recipe, u))
 rollout_cpu = time.process_time() - cpu
+release_scenes()  # the build starts without the scene the rollouts kept, as a fresh worker does
 cpu = time.process_time()
 manifest = build(recipe, out, progress=False).manifest
 build_cpu = time.process_time() - cpu
