@@ -448,3 +448,15 @@ def test_stop_distances_against_the_rebuilt_apartments(built: tuple[Path, Path],
     assert got["median_m"] == pytest.approx(statistics.median(distances))
     assert got["max_m"] == pytest.approx(max(distances)) and max(distances) > 2.0
     assert got["beyond_view_radius"] == sum(d > 1.0 for d in distances) >= 1
+
+
+def test_a_ledger_joined_in_several_blocks_gives_the_same_figures(built: tuple[Path, Path],
+                                                                  monkeypatch: pytest.MonkeyPatch) -> None:
+    import navdata.audit.dataset as dataset
+
+    whole = audit(read_build(built[0])).figures
+    monkeypatch.setattr(dataset, "LEDGER_BLOCK", 5)  # 24 drops: five blocks, five passes over the rows
+    blocks = audit(read_build(built[0])).figures
+    assert whole["drops"]["dropped"] >= 20 and math.ceil(whole["drops"]["dropped"] / 5) > 1
+    for key in ("drops", "agreement", "grounding"):
+        assert blocks[key] == whole[key]
