@@ -270,9 +270,9 @@ def post_train(parent: Path, data: list[str], run: Path, spec: LoopSpec, progres
     meta = json.loads((parent / "config.json").read_text())
     cfg = from_dict(meta["train_config"])
     post = spec.train
-    rl = RLConfig(post.rl_lambda if rl_data else 0.0, post.rl_clip, post.rl_max_std, post.rl_batch_size,
-                  kl=post.rl_kl if rl_data else 0.0, reference=str(_checkpoint(spec.start)) if post.rl_kl else "",
-                  gamma=spec.collect.rewards.gamma)
+    kl = post.rl_kl if rl_data else 0.0
+    rl = RLConfig(post.rl_lambda if rl_data else 0.0, post.rl_clip, post.rl_max_std, post.rl_batch_size, kl=kl,
+                  reference=str(_checkpoint(spec.start)) if kl else "", gamma=spec.collect.rewards.gamma)
     cfg = type(cfg)(**{**cfg.__dict__, "max_steps": int(meta["step"]) + post.steps_per_round,
                        "time_budget_min": 0.0, "train_episodes": post.episodes_per_source, "rl": rl})
     _prepare_run(run, parent)

@@ -138,8 +138,8 @@ class _LearnerView:
 
 class RLDataset(Dataset):
     """The RL rows of the sources `rl_sources` (indices into the training dataset's sources): items as the SFT
-    dataset builds them, from the learner's view, plus the behaviour log-probability and the normalised advantage
-    (over all these rows: the rollout batch)."""
+    dataset builds them, from the learner's view, plus logp_old per coordinate (after `set_reference`) and the
+    normalised advantage (over all these rows: the rollout batch)."""
 
     def __init__(self, nav: Any, rl_sources: Sequence[int]):
         if not isinstance(nav, NavDataset):
@@ -158,13 +158,13 @@ class RLDataset(Dataset):
         self.nav = NavDataset(views, nav.cfg, nav.prompts.tokenizer, nav.full_side, nav.features)
         if not len(self.nav):
             raise ValueError("rl.lam > 0 but rl_data holds no rows with an RL record (rl_log_prob)")
+
         def column(name: str, dtype: Any) -> np.ndarray:
             return np.array([views[s].rl[name].iloc[r] for s, r in self.nav.items], dtype)
 
         self.returns = column("rl_return", np.float64)
         self.episodes, self.steps = column("episode_id", object), column("step", np.int64)
         self.behaviour_log_prob = column("rl_log_prob", np.float32)
-        self.old_log_prob = np.zeros((len(self.nav), 0), np.float32)  # until `set_reference`
         self.advantage = normalised_advantages(self.returns)
 
     def log_probs(self, model: torch.nn.Module, max_std: float, batch_size: int, autocast: Any) -> np.ndarray:
@@ -173,7 +173,7 @@ class RLDataset(Dataset):
         values: list[list[float]] = []
         with torch.no_grad(), autocast:
             for start in range(0, len(self), batch_size):
-                batch = rl_collate([self[i] for i in range(start, min(len(self), start + batch_size))])
+                batch = collate([self.nav[i] for i in range(start, min(len(self), start + batch_size))])
                 out = model(batch)
                 values += coordinate_log_probs(out["mean"].float(), out["log_std"].float(),
                                                batch["trajectory"].to(out["mean"].device), max_std).tolist()

@@ -281,6 +281,7 @@ def train(cfg: TrainConfig, data: Sequence[str | Path], run: str | Path, progres
         from trainers import rl
 
         rl_set = rl.RLDataset(prepared.dataset, rl.source_indices(data, rl_data))
+
         def reference_policy() -> torch.nn.Module:  # the KL penalty's, in the same mode as the model replayed
             return load_checkpoint(cfg.rl.reference, device)[0].train(model.training)
 
