@@ -149,9 +149,10 @@ class Episodes:
                 ids = _read_group(shard, group, ["episode_id"]).column("episode_id").to_pylist()
                 keys.append(np.fromiter((hash64(i) for i in ids), dtype=np.uint64, count=len(ids)))
             where.append((np.uint64(k) << np.uint64(32)) | np.arange(sum(sizes), dtype=np.uint64))
-        order = np.argsort(np.concatenate(keys) if keys else np.empty(0, dtype=np.uint64), kind="stable")
-        self._keys = (np.concatenate(keys) if keys else np.empty(0, dtype=np.uint64))[order]
-        self._where = (np.concatenate(where) if where else np.empty(0, dtype=np.uint64))[order]
+        none = np.empty(0, dtype=np.uint64)
+        all_keys = np.concatenate([none, *keys])
+        order = np.argsort(all_keys, kind="stable")
+        self._keys, self._where = all_keys[order], np.concatenate([none, *where])[order]
         self._group: tuple[int, int, list[dict[str, Any]]] | None = None
         self._last: dict[str, Any] | None = None
 
@@ -182,21 +183,25 @@ class Episodes:
     def __contains__(self, episode_id: object) -> bool:
         return isinstance(episode_id, str) and self.get(episode_id) is not None
 
-    def _row(self, k: int, index: int) -> dict[str, Any]:
+    def _locate(self, k: int, index: int) -> tuple[int, int]:
+        """(row group, index within it) of shard k's row `index`."""
         group = bisect.bisect_right(self._starts[k], index) - 1
+        return group, index - self._starts[k][group]
+
+    def _row(self, k: int, index: int) -> dict[str, Any]:
+        group, offset = self._locate(k, index)
         if self._group is None or self._group[:2] != (k, group):
             rows = _read_group(self._shards[k], group, EPISODE_COLUMNS).to_pylist()
             for j, row in enumerate(rows):
                 row["_shard"], row["_row"] = self._shards[k], self._starts[k][group] + j
             self._group = (k, group, rows)
-        return self._group[2][index - self._starts[k][group]]
+        return self._group[2][offset]
 
     def cell(self, episode_id: str, column: str) -> Any:
         """The episode's value in a column the index leaves out (the goal photo), reading only its row group."""
         row = self[episode_id]
-        k = self._shards.index(row["_shard"])
-        group = bisect.bisect_right(self._starts[k], row["_row"]) - 1
-        return _read_group(row["_shard"], group, [column]).column(column)[row["_row"] - self._starts[k][group]].as_py()
+        group, offset = self._locate(self._shards.index(row["_shard"]), row["_row"])
+        return _read_group(row["_shard"], group, [column]).column(column)[offset].as_py()
 
     def stream(self, columns: list[str]) -> Iterator[dict[str, Any]]:
         """Every episode row in file order, `columns` only, one row group at a time."""
@@ -636,6 +641,7 @@ def audit(ds: Dataset) -> Audit:
     values = {name: Distribution(1.0) for name in ("cot_chars", "cot_words", "summary_chars")}
     steps = think_steps = episode_count = 0
     episode, episode_steps, episode_think = None, 0, 0
+    placed: tuple[str, str] | None = None  # the (split, scene) of the previous row
     columns = ["episode_id", "task", "task_split", "split", "scene_id", "think", "think_triggers", "cot", "summary",
                "cot_dropped_reason"]
     for row in rows.stream(columns):
@@ -653,9 +659,11 @@ def audit(ds: Dataset) -> Audit:
         tables["splits"].add(row["split"], row, first)
         tables["task_splits"].add(row["task"] + (f"/{row['task_split']}" if row["task_split"] else ""), row, first)
         tables["goal_categories"].add(episodes[row["episode_id"]]["goal_category"] or "(none)", row, first)
-        scene = [hash64(row["scene_id"])]
-        split_scenes.setdefault(row["split"], HyperLogLog()).add(scene)
-        scenes.add(scene)
+        if (row["split"], row["scene_id"]) != placed:  # a repeat adds nothing to a distinct count: once a run
+            placed = (row["split"], row["scene_id"])
+            scene = [hash64(row["scene_id"])]
+            split_scenes.setdefault(row["split"], HyperLogLog()).add(scene)
+            scenes.add(scene)
         if row["cot_dropped_reason"]:
             shard_reasons[row["cot_dropped_reason"]] += 1
         if row["think"]:

@@ -31,7 +31,8 @@ def choose_samples(audits: Sequence[Audit], n: int, seed: int) -> list[list[Anno
     """`n` kept annotations of the first dataset (seeded, from its pools); for a second dataset the same steps
     where it annotated them too (two annotators on one recipe show the same step side by side), else its own
     picks."""
-    first = [v for pool in audits[0].pools.values() for v in pool]
+    # in row order, so that `_stratified` reads each row group once, not once per stratum
+    first = sorted((v for pool in audits[0].pools.values() for v in pool), key=lambda v: v.index)
     picked = _stratified(first, audits[0].dataset.rows, n, random.Random(seed))
     out = [picked]
     for other in audits[1:]:
@@ -41,7 +42,7 @@ def choose_samples(audits: Sequence[Audit], n: int, seed: int) -> list[list[Anno
         if sum(v is not None for v in same) >= len(picked) / 2:
             out.append([v for v in same if v is not None])
         else:
-            own = [v for pool in other.pools.values() for v in pool]
+            own = sorted((v for pool in other.pools.values() for v in pool), key=lambda v: v.index)
             out.append(_stratified(own, other.dataset.rows, n, random.Random(seed)))
     return out
 
@@ -187,7 +188,7 @@ def _drops_section(audits: Sequence[Audit]) -> str:
         shown = "".join(
             f'<div class="drop"><span class="tag bad">{e(v.filter)}: {e(v.reason)}</span> '
             f'<span class="muted">score {e(num(v.score, 1))}{" · " + e(v.detail) if v.detail else ""} · sample '
-            f'{e(a.dataset.rows[v.index]["sample_id"])}</span><div class="text small">{e(v.think or v.raw)}</div></div>'
+            f'{e(v.sample_id)}</span><div class="text small">{e(v.think or v.raw)}</div></div>'
             for v in a.drop_examples)
         return (funnel + agree + _row(_img(charts[k], "drops"), _table(["filter", "reason", "dropped",
                                                                           "of annotated"], rows, 2))
