@@ -73,6 +73,7 @@ class World:
 
     def reset(self) -> None:
         """Back to the state as built (people parked, undressed): a reused world renders as a fresh one would."""
+        mujoco.mj_resetData(self.model, self.data)  # every mocap pose, parked people's orientations included
         rgba, labels = self._as_built
         self.model.geom_rgba[:] = rgba
         self.labels[:] = labels

@@ -101,7 +101,6 @@ def test_recipe_visibility_reaches_the_rollouts_and_the_manifest():
     assert parse_recipe(load_yaml("manifests/mini.yaml")).camera.visibility.config() == VisibilityConfig()
 
 
-
 def test_merged_stand_in_labels_what_the_segmentation_pass_labels(scene_and_poses):
     """One mesh per instance, walls merged, no floor or ceiling: at the same grid the label images are the
     segmentation pass's but for a rare edge pixel, people included, and facing a wall from close by too."""
