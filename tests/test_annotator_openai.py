@@ -124,8 +124,10 @@ def test_transient_failures_recover_within_the_retries(tmp_path: Path) -> None:
 def test_mixed_misbehaviour_is_fully_accounted_for(tmp_path: Path) -> None:
     mix = "good:4,http_429:1,http_500:1,http_400:1,hang:1,malformed:1,truncated:1,offformat:1,empty:1"
     with VLMServer("--mode", "mix", "--mix", mix, "--hang-s", "2") as server:
+        # 12 episodes (about 38 requests): a timeout changes later prompts' memory, so on a loaded machine the mix
+        # each body draws shifts; with 6 (19 requests) a CI run once drew only 3 distinct failure kinds
         items, labeling, drops = _label(_annotator(server.url, tmp_path, timeout_s=0.3, error_budget=1000),
-                                        episodes=6)
+                                        episodes=12)
         stats = server.stats()
     requested = labeling.annotation.counters.total
     kept = labeling.memory.counters.forwarded
