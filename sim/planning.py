@@ -203,6 +203,33 @@ class NavGrid:
         return labels == (int(np.argmax(sizes)) + 1)
 
 
+class Waypoints:
+    """A fixed set of reachable cells whose expert fields are computed once each, on first use.
+
+    Routes between waypoints then cost a walk down a cached predecessor tree instead of a Dijkstra over the
+    whole grid per leg (about 3 ms each, the largest cost of a tracking episode's people after rendering).
+    """
+
+    def __init__(self, grid: NavGrid, reachable: np.ndarray, count: int, seed: int) -> None:
+        cells = np.argwhere(reachable)
+        rng = np.random.default_rng([seed, count])
+        self.grid = grid
+        self.cells = cells[np.sort(rng.choice(len(cells), size=min(count, len(cells)), replace=False))]
+        self._fields: dict[int, Field] = {}
+
+    def __len__(self) -> int:
+        return len(self.cells)
+
+    def point(self, k: int) -> tuple[float, float]:
+        return self.grid.point(int(self.cells[k, 0]), int(self.cells[k, 1]))
+
+    def field(self, k: int) -> Field:
+        """Expert-weighted distances to waypoint `k`: its tree walks any free cell's shortest path to it."""
+        if k not in self._fields:
+            self._fields[k] = self.grid.field(self.cells[k:k + 1], expert=True)
+        return self._fields[k]
+
+
 def smooth_path(grid: NavGrid, points: np.ndarray, window: int = 9) -> np.ndarray:
     """Moving-average the 8-connected staircase into a drivable curve, keeping raw points where smoothing
     would leave free space; endpoints are kept exactly."""

@@ -22,9 +22,9 @@ from sim.layout import Layout, SceneConfig, generate_layout
 from sim.metrics import MAX_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS
 from sim.nmpc import NMPCConfig, unicycle_step
-from sim.planning import Field, NavGrid, arc_lengths, drive_poses, turn_towards
+from sim.planning import Field, NavGrid, Waypoints, arc_lengths, drive_poses, turn_towards
 from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepFacts
-from sim.tasks import FOLLOW_GAP, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
+from sim.tasks import FOLLOW_GAP, WALK_WAYPOINTS, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
 from sim.world import World
 
 MIN_FOLLOW_DISTANCE = 1.2  # metres; the tracking benchmark counts < 0.5 m as a collision, < 1 m as no success
@@ -44,6 +44,7 @@ class Scene:
     grid: NavGrid
     reachable: np.ndarray
     views: dict[str, np.ndarray]
+    waypoints: Waypoints  # where people walk to, their fields cached for every episode in the scene
     world: World
     _fields: dict = field(default_factory=dict)
 
@@ -54,7 +55,8 @@ class Scene:
         grid = NavGrid(layout, CAMERA_PRESETS[rollout.camera].radius)
         reachable = grid.largest_component()
         world = World(layout, rollout.camera, rollout.width, rollout.height, rollout.visibility)
-        return cls(seed, layout, grid, reachable, goal_instances(layout, grid, reachable), world)
+        return cls(seed, layout, grid, reachable, goal_instances(layout, grid, reachable),
+                   Waypoints(grid, reachable, WALK_WAYPOINTS, seed), world)
 
     @property
     def scene_id(self) -> str:
@@ -225,8 +227,7 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
     while k < min(len(poses), limit):
         pose = poses[k]
         place_people(world, spec, k)
-        rgb, depth, seg = world.render(pose, depth=cfg.depth)
-        fractions = world.pixel_fractions(seg)
+        rgb, depth, fractions = world.sense(pose, depth=cfg.depth)
         visible = tuple(dataclasses.replace(v, outfit=outfits[v.instance_id]) if v.instance_id in outfits else v
                         for v in world.visible_in(pose, fractions, cfg.visible_fraction))
         room = scene.layout.room_at(pose.x, pose.y)
@@ -321,7 +322,7 @@ def make_specs(scene: Scene, task: str, count: int, seed: int, cfg: RolloutConfi
         index += 1
         try:
             spec = make_spec(task, split, episode_id, rng, scene.layout, scene.grid, scene.reachable,
-                             scene.views, cfg.step_dt, scene.goal_field, cfg.max_track_steps)
+                             scene.views, cfg.step_dt, scene.goal_field, scene.waypoints, cfg.max_track_steps)
         except EpisodeUnavailable:
             continue
         made += 1

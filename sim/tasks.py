@@ -19,7 +19,7 @@ from sim.catalog import (
 )
 from sim.layout import Instance, Layout
 from sim.mjcf import PERSON_SLOTS
-from sim.planning import Field, NavGrid, arc_lengths, resample, smooth_path
+from sim.planning import Field, NavGrid, Waypoints, arc_lengths, resample, smooth_path
 from sim.records import TASK_SPLITS, TASKS, GoalSpec, Pose
 
 OVON_SEEN = ("chair", "bed", "sofa", "toilet", "tv_monitor", "plant", "table", "refrigerator", "sink", "bookshelf")
@@ -32,6 +32,7 @@ EXPERTS = ("shortest", "explore")
 VISIBLE_FRACTION = 0.01
 FOLLOW_GAP = 2.0  # the tracking expert keeps this far behind the target, along its path
 ARRIVAL_PAUSE_S = 2.0  # the target stands this long at the end of its route
+WALK_WAYPOINTS = 64  # reachable cells per apartment that people's walks head for (about ten a room)
 
 
 class EpisodeUnavailable(ValueError):
@@ -154,26 +155,21 @@ def _heading(points: np.ndarray, from_end: bool, span: float = 1.0) -> np.ndarra
     return v / n if n > 1e-9 else v
 
 
-def _walk_path(rng: np.random.Generator, grid: NavGrid, reachable: np.ndarray, start: tuple[float, float],
+def _walk_path(rng: np.random.Generator, grid: NavGrid, waypoints: Waypoints, start: tuple[float, float],
                legs: int) -> np.ndarray:
-    """A person's route through `legs` random reachable points along shortest paths, smoothed. A new leg may
-    not double back on the last one: people who turn around walk into whoever follows them."""
-    cells = np.argwhere(reachable)
+    """A person's route from `start` through `legs` random waypoints along shortest paths, smoothed. A new leg
+    may not double back on the last one: people who turn around walk into whoever follows them. Each leg walks
+    the cached field of the waypoint it heads for, so a route costs no Dijkstra of its own."""
     route = np.asarray(start, dtype=float)[None, :]
-    # one field from the route's end serves every candidate goal (the graph is undirected), and every leg until
-    # the route grows: a leg that finds no goal leaves the end where it was
-    from_here: Field | None = None
     arriving: np.ndarray | None = None  # the heading the route arrives at its end with
     for _ in range(legs):
         here = route[-1]
         for _attempt in range(20):
-            r, c = cells[int(rng.integers(len(cells)))]
-            goal = grid.point(int(r), int(c))
+            k = int(rng.integers(len(waypoints)))
+            goal = waypoints.point(k)
             if math.hypot(goal[0] - here[0], goal[1] - here[1]) < 3.0:
                 continue
-            if from_here is None:
-                from_here = grid.field(np.array([grid.cell(float(here[0]), float(here[1]))]), expert=True)
-            leg = grid.path(from_here, *goal)[::-1]
+            leg = grid.path(waypoints.field(k), float(here[0]), float(here[1]))
             if len(leg) < 2:
                 continue
             leg = smooth_path(grid, leg)
@@ -181,7 +177,7 @@ def _walk_path(rng: np.random.Generator, grid: NavGrid, reachable: np.ndarray, s
                 arriving = _heading(route, True)
             if len(route) == 1 or float(arriving @ _heading(leg, False)) > -0.2:
                 route = np.concatenate([route, leg[1:]])
-                from_here = arriving = None
+                arriving = None
                 break
     return route
 
@@ -206,18 +202,19 @@ def _timed(rng: np.random.Generator, route: np.ndarray, dt: float, steps: int | 
     return np.array(out)
 
 
-def _loop_walk(rng, grid, reachable, steps: int, dt: float) -> np.ndarray:
+def _loop_walk(rng, grid, reachable, waypoints: Waypoints, steps: int, dt: float) -> np.ndarray:
     cells = np.argwhere(reachable)
     r, c = cells[int(rng.integers(len(cells)))]
-    route = _walk_path(rng, grid, reachable, grid.point(int(r), int(c)), legs=4)
+    route = _walk_path(rng, grid, waypoints, grid.point(int(r), int(c)), legs=4)
     return _timed(rng, route, dt, steps=steps)
 
 
 def make_spec(task: str, task_split: str, episode_id: str, rng: np.random.Generator, layout: Layout,
               grid: NavGrid, reachable: np.ndarray, views: dict[str, np.ndarray], dt: float,
-              goal_field: Callable[[tuple[str, ...]], Field], max_track_steps: int = 300) -> EpisodeSpec:
+              goal_field: Callable[[tuple[str, ...]], Field], waypoints: Waypoints,
+              max_track_steps: int = 300) -> EpisodeSpec:
     """The spec of one episode. `goal_field` gives the geodesic field of a goal's view points (a cache: the
-    expert and the metrics need the same field later)."""
+    expert and the metrics need the same field later); people walk between the scene's `waypoints`."""
     if task not in TASKS:
         raise ValueError(f"unknown task {task!r} (choose from {', '.join(TASKS)})")
     if task_split not in TASK_SPLITS[task]:
@@ -226,7 +223,7 @@ def make_spec(task: str, task_split: str, episode_id: str, rng: np.random.Genera
     for iid in views:
         by_cat.setdefault(layout.instance(iid).category, []).append(iid)
     if task == "track":
-        return _track_spec(task_split, episode_id, rng, grid, reachable, dt, max_track_steps)
+        return _track_spec(task_split, episode_id, rng, grid, reachable, waypoints, dt, max_track_steps)
     if task == "imagenav":
         iid = _pick(rng, sorted(views))
         goal = GoalSpec("instance", layout.instance(iid).category, (iid,), "the place in the goal image")
@@ -256,11 +253,11 @@ def make_spec(task: str, task_split: str, episode_id: str, rng: np.random.Genera
     return EpisodeSpec(episode_id, task, task_split, instruction, goal, start)
 
 
-def _track_spec(task_split, episode_id, rng, grid, reachable, dt, max_steps) -> EpisodeSpec:
+def _track_spec(task_split, episode_id, rng, grid, reachable, waypoints, dt, max_steps) -> EpisodeSpec:
     cells = np.argwhere(reachable)
     for _attempt in range(10):
         r, c = cells[int(rng.integers(len(cells)))]
-        route = _walk_path(rng, grid, reachable, grid.point(int(r), int(c)), legs=int(rng.integers(2, 4)))
+        route = _walk_path(rng, grid, waypoints, grid.point(int(r), int(c)), legs=int(rng.integers(2, 4)))
         length = float(np.linalg.norm(np.diff(route, axis=0), axis=1).sum())
         if length > FOLLOW_GAP + 6.0:
             break
@@ -292,8 +289,9 @@ def _track_spec(task_split, episode_id, rng, grid, reachable, dt, max_steps) -> 
         else:
             other_shirt, role = str(_pick(rng, [c for c in CLOTHING if c != shirt])), "bystander"
             other_pants = str(_pick(rng, pants_choices))
+        walk = _loop_walk(rng, grid, reachable, waypoints, steps, dt)
         people.append(PersonSpec(slot, other_shirt, other_pants, SKIN_TONES[int(rng.integers(4))],
-                                 str(_pick(rng, GARMENTS)), _loop_walk(rng, grid, reachable, steps, dt), role))
+                                 str(_pick(rng, GARMENTS)), walk, role))
     description = f"the person in the {shirt} {garment}"
     if task_split == "at":
         instruction = _pick(rng, AMBIGUOUS_TEMPLATES)

@@ -25,7 +25,9 @@ from __future__ import annotations
 
 import functools
 import math
+from dataclasses import dataclass
 
+import cv2
 import mujoco
 import numpy as np
 
@@ -33,6 +35,7 @@ from sim.config import VisibilityConfig as VisibilityConfig  # re-exported: the 
 from sim.layout import WALL_HEIGHT
 
 HIDDEN_GROUP = 5  # a geom group MjvOption does not draw by default
+LABEL_DTYPE = np.int16  # label images: -1 (nothing labelled) or an index into World.labels
 
 
 class CulledView:
@@ -74,26 +77,56 @@ class CulledView:
         return np.flatnonzero(in_view)
 
 
-def segmentation_labels(pixels: np.ndarray, scene: mujoco.MjvScene, geom_label: np.ndarray,
-                        drawn: np.ndarray | None = None) -> np.ndarray:
-    """A segmentation pass's (rows, cols, 3) id colours, bottom row first, as a top-row-first label image.
+def id_labels(scene: mujoco.MjvScene, geom_label: np.ndarray, drawn: np.ndarray | None = None) -> np.ndarray:
+    """The label of each id colour of a segmentation pass over `scene` (index 0: the background).
 
-    Id colour c encodes scene geom c - 1 (0 is the background); `geom_label` maps model geom ids to labels and
-    index -1 to the background label. `drawn`, the model geoms handed to the scene in id order, spares reading
-    every scene geom back when the scene holds exactly those.
+    Id colour c encodes scene geom c - 1; `geom_label` maps model geom ids to labels and index -1 to the
+    background label. `drawn`, the model geoms handed to the scene in id order, spares reading every scene geom
+    back when the scene holds exactly those.
     """
     if drawn is not None and scene.ngeom == len(drawn):
-        seg_label = np.concatenate([[-1], geom_label[drawn]]).astype(np.intp)
-    else:
-        seg_label = np.full(scene.ngeom + 1, -1, dtype=np.intp)
-        geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
-        for g in scene.geoms[: scene.ngeom]:
-            if g.segid >= 0 and g.objtype == geom_type:
-                seg_label[g.segid + 1] = geom_label[g.objid]
-    if scene.ngeom < 255:  # every id colour fits in the red channel; take: about 2x faster than indexing
-        return seg_label.take(pixels[::-1, :, 0])
-    ids = pixels[::-1].astype(np.int32)
-    return seg_label.take(ids[..., 0] | (ids[..., 1] << 8) | (ids[..., 2] << 16))
+        return np.concatenate([[-1], geom_label[drawn]]).astype(LABEL_DTYPE)
+    id_label = np.full(scene.ngeom + 1, -1, dtype=LABEL_DTYPE)
+    geom_type = int(mujoco.mjtObj.mjOBJ_GEOM)
+    for g in scene.geoms[: scene.ngeom]:
+        if g.segid >= 0 and g.objtype == geom_type:
+            id_label[g.segid + 1] = geom_label[g.objid]
+    return id_label
+
+
+@dataclass(frozen=True)
+class LabelPass:
+    """What one visibility pass measured: a segmentation pass's id colours ((rows, cols, 3), bottom row first)
+    with the label of each id, or (rays) the label image itself.
+
+    A rollout needs only each label's pixel count, which the id colours' histogram gives without building the
+    label image (after a render the caches are cold, and a gather of the whole grid costs more than the count).
+    """
+
+    pixels: np.ndarray | None = None
+    id_label: np.ndarray | None = None
+    image: np.ndarray | None = None
+
+    def labels(self) -> np.ndarray:
+        """The top-row-first label image: -1 where nothing labelled is seen."""
+        if self.image is not None:
+            return self.image
+        if len(self.id_label) <= 256:  # every id colour fits in the red channel
+            return self.id_label.take(np.ascontiguousarray(self.pixels[::-1, :, 0]))
+        ids = self.pixels[::-1].astype(np.int32)
+        return self.id_label.take(ids[..., 0] | (ids[..., 1] << 8) | (ids[..., 2] << 16))
+
+    def counts(self, n_labels: int) -> np.ndarray:
+        """Pixels of each label 0..n_labels - 1 (floats holding whole numbers)."""
+        if self.image is None and len(self.id_label) <= 256:
+            hist = cv2.calcHist([self.pixels], [0], None, [256], [0, 256]).ravel()[:len(self.id_label)]
+            return np.bincount(self.id_label + 1, weights=hist, minlength=n_labels + 1)[1:n_labels + 1]
+        return np.bincount((self.labels() + 1).ravel(), minlength=n_labels + 1)[1:n_labels + 1].astype(float)
+
+    @property
+    def size(self) -> int:
+        grid = self.image if self.image is not None else self.pixels
+        return grid.shape[0] * grid.shape[1]
 
 
 class RayGrid:
@@ -118,7 +151,7 @@ class RayGrid:
         vec = (self._dirs @ rot.T).ravel()
         mujoco.mj_multiRay(self.model, data, data.cam_xpos[self.camera_id].copy(), vec, self._geomgroup, True, -1,
                            self._geomid, self._dist, None, self.cols * self.rows, cutoff)
-        return geom_label[self._geomid].reshape(self.rows, self.cols).astype(np.int32)
+        return geom_label[self._geomid].reshape(self.rows, self.cols).astype(LABEL_DTYPE)
 
 
 SLICES, STACKS = 12, 6  # the tessellation of the rendered model (mjcf.py's numslices / numstacks)
@@ -276,26 +309,27 @@ class MergedView:
         self.scene = mujoco.MjvScene(self.model, maxgeom=self.model.ngeom + 8)
         self._view = CulledView(self.model, "head", cols, rows)
         self._rect = mujoco.MjrRect(0, 0, cols, rows)
-        self._pixels = np.empty((rows, cols, 3), dtype=np.uint8)
+        self._shape = (rows, cols, 3)
         self._mjr: mujoco.MjrContext | None = None
         flags = self.scene.flags  # this scene is only ever drawn in segmentation colours
         flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
 
-    def labels(self, data: mujoco.MjData) -> np.ndarray:
-        """The label image of `data`'s state (its mocap bodies copied over), in the GL context made current."""
+    def label_pass(self, data: mujoco.MjData) -> LabelPass:
+        """The label pass of `data`'s state (its mocap bodies copied over), in the GL context made current."""
         self.data.mocap_pos[self._order] = data.mocap_pos[self._mocap]
         self.data.mocap_quat[self._order] = data.mocap_quat[self._mocap]
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
         drawn = self._view.update(self.model, self.data, self.scene)
         if not (self.geom_label[drawn] >= 0).any():  # only walls in view: nothing to label, nothing to draw
-            return np.full(self._pixels.shape[:2], -1, dtype=np.intp)
+            return LabelPass(image=np.full(self._shape[:2], -1, dtype=LABEL_DTYPE))
         if self._mjr is None:
             self._mjr = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_50.value)
         mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr)
         mujoco.mjr_render(self._rect, self.scene, self._mjr)
-        mujoco.mjr_readPixels(self._pixels, None, self._rect, self._mjr)
-        return segmentation_labels(self._pixels, self.scene, self.geom_label, drawn)
+        pixels = np.empty(self._shape, dtype=np.uint8)  # its own buffer: a pass outlives the next one
+        mujoco.mjr_readPixels(pixels, None, self._rect, self._mjr)
+        return LabelPass(pixels, id_labels(self.scene, self.geom_label, drawn))
 
     def close(self) -> None:
         """Free the render context (the GL context it lives in made current by the caller)."""

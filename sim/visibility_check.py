@@ -77,6 +77,11 @@ class ProbeWorld(World):
             self.frames.append((labels, measured))
         return rgb, depth_img, labels
 
+    def sense(self, pose: Pose, depth: bool = False) -> tuple[np.ndarray, np.ndarray | None, dict[int, float]]:
+        """The rollout's call, through `render`, so that every frame a rollout records is probed too."""
+        rgb, depth_img, labels = self.render(pose, depth)
+        return rgb, depth_img, self.pixel_fractions(labels)
+
 
 def _above(world: World, labels: np.ndarray, threshold: float) -> dict[int, float]:
     return {k: f for k, f in world.pixel_fractions(labels).items() if f >= threshold}

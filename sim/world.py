@@ -13,7 +13,7 @@ from sim.layout import Layout
 from sim.metrics import MIN_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS, PARKED_Z, PERSON_SLOTS, CameraPreset, build_mjcf
 from sim.records import Pose, VisibleInstance, wrap
-from sim.visibility import CulledView, MergedView, RayGrid, VisibilityConfig, segmentation_labels
+from sim.visibility import CulledView, LabelPass, MergedView, RayGrid, VisibilityConfig, id_labels
 
 MIN_VISIBLE_FRACTION = MIN_VIEW_FRACTION  # one threshold for "visible" everywhere: about 100 px at 224x224
 RAY_CUTOFF = 50.0  # metres, the far clipping plane: rays see what the camera sees
@@ -139,6 +139,17 @@ class World:
         One scene update serves every pass; the label image is `self.visibility`'s (rows, cols) grid, full
         resolution only when it asks for it, so visibility costs a small pass instead of a second frame.
         """
+        rgb, depth_img, con = self._frame(pose, depth)
+        return rgb, depth_img, self._label_pass(self.visibility, con).labels() if segmentation else None
+
+    def sense(self, pose: Pose, depth: bool = False) -> tuple[np.ndarray, np.ndarray | None, dict[int, float]]:
+        """`render`, its visibility pass reduced straight to `pixel_fractions` (what a rollout records)."""
+        rgb, depth_img, con = self._frame(pose, depth)
+        labelled = self._label_pass(self.visibility, con)
+        return rgb, depth_img, self._fractions(labelled.counts(len(self.labels)), labelled.size)
+
+    def _frame(self, pose: Pose, depth: bool) -> tuple[np.ndarray, np.ndarray | None, mujoco.MjrContext]:
+        """The RGB frame (and depth) at `pose`, the render context left current for the label pass."""
         self.set_robot(pose)
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
@@ -148,31 +159,30 @@ class World:
         mujoco.mjr_render(self._rect, self._scene, con)
         mujoco.mjr_readPixels(rgb, None, self._rect, con)
         rgb = rgb[::-1].copy()  # GL rows run bottom-up
-        depth_img = self._depth(con) if depth else None
-        return rgb, depth_img, self._labels(self.visibility, con) if segmentation else None
+        return rgb, self._depth(con) if depth else None, con
 
     def label_image(self, visibility: VisibilityConfig | None = None) -> np.ndarray:
         """The label image (-1: walls, floors, nothing) of the state last rendered, measured as `visibility`
         (default: this world's own) says; other settings serve to check one against another."""
-        return self._labels(visibility or self.visibility, None)
+        return self._label_pass(visibility or self.visibility, None).labels()
 
-    def _labels(self, visibility: VisibilityConfig, con: mujoco.MjrContext | None) -> np.ndarray:
+    def _label_pass(self, visibility: VisibilityConfig, con: mujoco.MjrContext | None) -> LabelPass:
         """`con`: the render context already current (a render in progress), or None to make it so."""
         cols, rows = visibility.grid(self.width, self.height)
         if visibility.method == "rays":
             if visibility not in self._ray_grids:
                 self._ray_grids[visibility] = RayGrid(self.model, self._view.camera.fixedcamid, cols, rows, self.width,
                                                       self.height, self._view.option.geomgroup)
-            return self._ray_grids[visibility].labels(self.data, self._geom_label, RAY_CUTOFF)
+            return LabelPass(image=self._ray_grids[visibility].labels(self.data, self._geom_label, RAY_CUTOFF))
         if visibility.method == "merged":
             if (cols, rows) not in self._merged:
                 self._merged[cols, rows] = MergedView(self.model, self._geom_label, cols, rows)
             if con is None:
                 self._context()
-            return self._merged[cols, rows].labels(self.data)
+            return self._merged[cols, rows].label_pass(self.data)
         pixels = np.empty((rows, cols, 3), dtype=np.uint8)
         self._id_pass(mujoco.MjrRect(0, 0, cols, rows), con or self._context(), pixels, None)
-        return segmentation_labels(pixels, self._scene, self._geom_label, self._drawn)
+        return LabelPass(pixels, id_labels(self._scene, self._geom_label, self._drawn))
 
     def _id_pass(self, rect: mujoco.MjrRect, con: mujoco.MjrContext, rgb: np.ndarray | None,
                  depth: np.ndarray | None) -> None:
@@ -197,9 +207,13 @@ class World:
         return (d_coef / (buffer[::-1].astype(np.float64) + c_coef)).astype(np.float32)
 
     def pixel_fractions(self, labels: np.ndarray) -> dict[int, float]:
-        counts = np.bincount((labels + 1).ravel(), minlength=len(self.labels) + 1)[1:]
+        """Share of the label image each label covers, for the labels it shows."""
+        return self._fractions(np.bincount((labels + 1).ravel(), minlength=len(self.labels) + 1)[1:], labels.size)
+
+    @staticmethod
+    def _fractions(counts: np.ndarray, size: int) -> dict[int, float]:
         seen = np.flatnonzero(counts)
-        return dict(zip(seen.tolist(), (counts[seen] / labels.size).tolist(), strict=True))
+        return dict(zip(seen.tolist(), (counts[seen] / size).tolist(), strict=True))
 
     def visible(self, pose: Pose, labels: np.ndarray,
                 min_fraction: float = MIN_VISIBLE_FRACTION) -> tuple[VisibleInstance, ...]:

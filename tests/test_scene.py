@@ -28,10 +28,18 @@ from sim.catalog import (
 )
 from sim.layout import ROBOT_RADII, WALL_HEIGHT, WALL_THICKNESS, Layout, SceneConfig, generate_layout
 from sim.mjcf import CAMERA_PRESETS, build_mjcf
-from sim.planning import VIEW_RADIUS, NavGrid
+from sim.planning import VIEW_RADIUS, NavGrid, Waypoints
 from sim.records import TASK_SPLITS
 from sim.rollout import RolloutConfig, Scene, make_specs
-from sim.tasks import MAX_START_DISTANCE, MIN_START_DISTANCE, OVON_SEEN, OVON_UNSEEN, goal_instances
+from sim.tasks import (
+    MAX_START_DISTANCE,
+    MIN_START_DISTANCE,
+    OVON_SEEN,
+    OVON_UNSEEN,
+    WALK_WAYPOINTS,
+    _walk_path,
+    goal_instances,
+)
 
 SEEDS = range(40)
 GOAL_SEEDS = (0, 3, 7, 12, 21, 33)  # full episode specs (tracking routes are the slow part)
@@ -430,6 +438,28 @@ def test_tracking_episodes_start_reachable_and_people_walk_free_space(goal_scene
                     assert all(p.shirt == target.shirt for p in spec.people if p.role == "distractor")
                 if split != "at":
                     assert target.shirt in spec.instruction
+
+
+def test_people_walk_between_waypoints_whose_fields_are_computed_once(goal_scenes) -> None:
+    """A route's legs end at the scene's waypoints, each a shortest path down its waypoint's cached field; the
+    waypoints are reachable cells drawn from the scene's seed, the same every time."""
+    built, _ = goal_scenes
+    scene = built[GOAL_SEEDS[0]]
+    grid, waypoints = scene.grid, scene.waypoints
+    assert len(waypoints) == WALK_WAYPOINTS and len({tuple(c) for c in waypoints.cells}) == len(waypoints)
+    assert all(scene.reachable[r, c] for r, c in waypoints.cells)
+    assert np.array_equal(Waypoints(grid, scene.reachable, WALK_WAYPOINTS, scene.seed).cells, waypoints.cells)
+    assert not np.array_equal(Waypoints(grid, scene.reachable, WALK_WAYPOINTS, scene.seed + 1).cells, waypoints.cells)
+    assert waypoints.field(3) is waypoints.field(3)  # computed once
+    assert waypoints.field(3).distance[tuple(waypoints.cells[3])] == 0.0
+    points = {waypoints.point(k) for k in range(len(waypoints))}
+    start = grid.point(*(int(v) for v in np.argwhere(scene.reachable)[0]))
+    legs = []
+    for seed in range(4):  # a leg that would double back is not taken: a route may have fewer legs than asked
+        route = _walk_path(np.random.default_rng(seed), grid, waypoints, start, legs=3)
+        assert tuple(route[0]) == start and tuple(route[-1]) in points  # smoothing keeps a leg's endpoints
+        legs.append(sum(tuple(p) in points for p in route[1:]))
+    assert max(legs) >= 2, legs
 
 
 # --- bad configuration -------------------------------------------------------------------------------------------

@@ -101,6 +101,25 @@ def test_recipe_visibility_reaches_the_rollouts_and_the_manifest():
     assert parse_recipe(load_yaml("manifests/mini.yaml")).camera.visibility.config() == VisibilityConfig()
 
 
+@pytest.mark.parametrize("visibility", [VisibilityConfig(), VisibilityConfig("segmentation", 64),
+                                        VisibilityConfig("rays", 16)], ids=str)
+def test_sense_counts_the_label_image_without_building_it(scene_and_poses, visibility):
+    """A rollout's `sense` reduces the label pass straight to pixel fractions: the same frame and the same
+    fractions as the label image `render` gives, people in view included."""
+    scene, poses = scene_and_poses
+    with World(scene.layout, "habitat", 96, 96, visibility) as world:
+        person = scene.layout.instances[0]
+        world.set_person(1, person.x + 0.6, person.y, 0.0)
+        seen = set()
+        for pose in poses:
+            rgb, _, fractions = world.sense(pose)
+            again, _, labels = world.render(pose)
+            assert np.array_equal(rgb, again)
+            assert fractions == world.pixel_fractions(labels)
+            seen |= fractions.keys()
+        assert len(seen) >= 5
+
+
 def test_merged_stand_in_labels_what_the_segmentation_pass_labels(scene_and_poses):
     """One mesh per instance, walls merged, no floor or ceiling: at the same grid the label images are the
     segmentation pass's but for a rare edge pixel, people included, and facing a wall from close by too."""
