@@ -2,10 +2,10 @@
 
 Builds the first --scenes apartments of --recipe exactly as a full build runs them: the same work units (the
 recipe's `work.episodes_per_unit` episodes each, all of an apartment's episodes, one scene build per unit), the
-same seeds, one worker. In the same fresh process it first measures raw RGB rendering on the first apartment
-(the camera moving along expert poses) and the expert rollouts of the same units alone, so the three rates share
-the machine's state. Rates are steps (frames) per CPU-second of this process: other load on a shared machine
-slows the wall clock but barely moves them.
+same seeds, one worker. In the same fresh process it measures raw RGB rendering on the first apartment (the
+camera moving along expert poses) before the expert rollouts of the same units alone and again after the build,
+pooled, so the three rates share the machine's state. Rates are steps (frames) per CPU-second of this process:
+other load on a shared machine slows the wall clock but barely moves them.
 
 Prints a table, then on its last line JSON: the three rates, build / rollout, build / raw RGB (target >= 0.5),
 rollout / raw RGB, where the build's unit time goes by stage, assembly rate, bytes per step, peak RSS.
@@ -43,12 +43,19 @@ full = load_recipe(recipe_path)
 recipe = dataclasses.replace(full, scenes=dataclasses.replace(full.scenes, count=scenes))
 units = plan_units(recipe)
 cfg = rollout_config(recipe)
-scene = Scene.build(units[0].scene_seed, rollout=cfg)
-try:
-    poses = camera_poses(scene, cfg, 0, want=200)
-    rgb_fps, _, rgb_cpu = render_fps(scene, poses, frames, segmentation=False)
-finally:
-    scene.close()
+
+
+def rgb_cpu_seconds():  # of `frames` raw RGB frames on the first apartment, its scene built outside the timing
+    scene = Scene.build(units[0].scene_seed, rollout=cfg)
+    try:
+        return render_fps(scene, camera_poses(scene, cfg, 0, want=200), frames, segmentation=False)[2]
+    finally:
+        scene.close()
+
+
+# raw RGB is measured before the rollouts and again after the build, and pooled: a machine whose speed drifts
+# during the run (a shared VM) moves both sides of the ratios alike, and the two halves show the drift
+rgb_before = rgb_cpu_seconds()
 cpu = time.process_time()
 rollout_steps = sum(len(ep.steps) for u in units for ep in sim_episodes(recipe, u))
 rollout_cpu = time.process_time() - cpu
@@ -56,10 +63,12 @@ release_scenes()  # the build starts without the scene the rollouts kept, as a f
 cpu = time.process_time()
 manifest = build(recipe, out, progress=False).manifest
 build_cpu = time.process_time() - cpu
+rgb_after = rgb_cpu_seconds()
 timings = manifest["timings"]
 print(json.dumps({
     "units": len(units), "episodes": manifest["dataset"]["episodes"], "steps": manifest["dataset"]["steps"],
-    "rgb_frames_per_cpu_s": frames / rgb_cpu, "rollout_steps": rollout_steps,
+    "rgb_frames_per_cpu_s": 2 * frames / (rgb_before + rgb_after),
+    "rgb_frames_per_cpu_s_before_after": [frames / rgb_before, frames / rgb_after], "rollout_steps": rollout_steps,
     "rollout_steps_per_cpu_s": rollout_steps / rollout_cpu, "build_cpu_seconds": build_cpu,
     "build_seconds": timings["build_seconds"], "assemble_seconds": timings["assemble_seconds"],
     "unit_seconds_by_stage": timings["unit_seconds_by_stage"],
@@ -94,10 +103,12 @@ def main() -> dict:
     unit_wall = stages["unit"]
     print(f"{args.recipe.name}, first {args.scenes} apartment(s): {run['units']} units, {run['episodes']} episodes, "
           f"{run['steps']} steps, one worker")
-    print(f"{'measurement':<34}{'per CPU-second':>16}  unit")
-    for name, rate in (("raw render, RGB", rgb), ("expert rollouts (same units)", rollout),
+    print(f"{'measurement':<46}{'per CPU-second':>16}  unit")
+    before, after = run["rgb_frames_per_cpu_s_before_after"]
+    for name, rate in ((f"raw render, RGB ({before:.0f} before, {after:.0f} after)", rgb),
+                       ("expert rollouts (same units)", rollout),
                        ("build (units + assembly)", build_rate)):
-        print(f"{name:<34}{rate:>16.1f}  steps/s")
+        print(f"{name:<46}{rate:>16.1f}  steps/s")
     share = {k: round(v / unit_wall, 3) for k, v in stages.items() if k not in ("unit", "unit_cpu")}
     print("unit wall time by stage: " + ", ".join(f"{k} {v:.0%}" for k, v in share.items()))
     verdict = "meets" if build_rate / rgb >= TARGET_BUILD_VS_RGB else "MISSES"
@@ -110,6 +121,7 @@ def main() -> dict:
                            "build_steps_per_s": round(build_rate, 1)},
         "build_vs_rgb": round(build_rate / rgb, 3), "build_vs_rollout": round(build_rate / rollout, 3),
         "rollout_vs_rgb": round(rollout / rgb, 3), "target_build_vs_rgb": TARGET_BUILD_VS_RGB,
+        "rgb_fps_before_after": [round(r, 1) for r in run["rgb_frames_per_cpu_s_before_after"]],
         "build_steps_per_s_wall": round(run["steps"] / run["build_seconds"], 1),
         "unit_wall_share_by_stage": share,
         "assemble_steps_per_s": round(run["steps"] / run["assemble_seconds"], 1),

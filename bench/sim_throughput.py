@@ -1,8 +1,9 @@
 """Simulator throughput: raw RGB rendering against cheap visibility and the expert rollout, in one run, one process.
 
 1. Raw render rates at --resolution on one built apartment, the camera moving along expert poses (the poses the
-   rollouts visit, so the frames have the same content as a dataset's): RGB only; RGB + the cheap visibility pass
-   the rollouts use (`sim.visibility`, default `merged` at 160 px); RGB + full-resolution segmentation.
+   rollouts visit, so the frames have the same content as a dataset's): RGB only (measured before the rollouts
+   and again after them, pooled); RGB + the cheap visibility pass the rollouts use (`sim.visibility`, default
+   `merged` at 160 px); RGB + full-resolution segmentation.
 2. Expert-rollout steps/s: `sim.rollout.rollout_episodes` for --episodes episodes of every task (16: a unit of the
    full recipe), timed end to end (scene build, episode specs, planning, rendering, visibility, facts); the four
    calls share one scene build, as a build's units of one apartment do in one worker.
@@ -147,19 +148,31 @@ def main(argv: list[str] | None = None) -> dict:
         full.close()
         scene.close()
     roll_sps, steps, episodes, roll_s, roll_cpu, per_task = rollout_rate(args.seed, args.episodes, cfg)
+    # raw RGB again after the rollouts, pooled with the first: a machine whose speed drifts during the run (a
+    # shared VM) then moves both sides of rollout / raw RGB alike, and the two halves show the drift
+    scene = Scene.build(args.seed, rollout=cfg)
+    try:
+        again = render_fps(scene, camera_poses(scene, cfg, args.seed, want=200), args.frames, segmentation=False)
+    finally:
+        scene.close()
+    first = renders["rgb_fps"]
+    rgb_halves = (args.frames / first[2], args.frames / again[2])
+    renders["rgb_fps"] = (2 * args.frames / (first[1] + again[1]), first[1] + again[1], first[2] + again[2])
     wall = {name: fps for name, (fps, _, _) in renders.items()} | {"rollout_steps_per_s": roll_sps}
     # rates per CPU second: what one core does, less sensitive than wall time to other load on a shared machine
     cpu = {name: args.frames / cpu_s for name, (_, _, cpu_s) in renders.items()}
+    cpu["rgb_fps"] = 2 * args.frames / renders["rgb_fps"][2]
     cpu["rollout_steps_per_s"] = steps / roll_cpu
     ratios = {f"{name.removesuffix('_fps')}_vs_rgb": round(cpu[name] / cpu["rgb_fps"], 3)
               for name in ("rgb_visibility_fps", "rgb_full_segmentation_fps")}
     ratios["rollout_vs_rgb"] = round(cpu["rollout_steps_per_s"] / cpu["rgb_fps"], 3)
     ratios["rollout_vs_rgb_wall"] = round(roll_sps / wall["rgb_fps"], 3)
     res = f"{cfg.width}x{cfg.height}"
-    names = {"rgb_fps": "raw render, RGB",
+    names = {"rgb_fps": f"raw RGB ({rgb_halves[0]:.0f} before, {rgb_halves[1]:.0f} after)",
              "rgb_visibility_fps": f"RGB + visibility ({vis.method} {vis.resolution or 'full'})",
              "rgb_full_segmentation_fps": "RGB + full-res segmentation"}
-    rows = [(names[k], f"{args.frames} frames", renders[k][1], wall[k], cpu[k], "frames/s") for k in renders]
+    rows = [(names[k], f"{args.frames * (2 if k == 'rgb_fps' else 1)} frames", renders[k][1], wall[k], cpu[k],
+             "frames/s") for k in renders]
     rows.append((f"expert rollout, {episodes} episodes", f"{steps} steps", roll_s, roll_sps,
                  cpu["rollout_steps_per_s"], "steps/s"))
     print(f"sim throughput: apartment {args.seed} ({len(scene.layout.rooms)} rooms, "
@@ -182,7 +195,7 @@ def main(argv: list[str] | None = None) -> dict:
         **{k: round(v, 1) for k, v in wall.items()}, **ratios, "target_ratio": TARGET_RATIO,
         "rollout_steps": steps, "rollout_episodes": episodes, "rollout_seconds": round(roll_s, 3),
         "rollout_per_task": per_task, "per_cpu_second": {k: round(v, 1) for k, v in cpu.items()},
-        "machine": machine_info(),
+        "rgb_fps_per_cpu_s_before_after": [round(r, 1) for r in rgb_halves], "machine": machine_info(),
     }
     print(json.dumps(result))
     return result
