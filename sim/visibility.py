@@ -4,11 +4,12 @@ A stored step needs only its RGB frame; the visibility facts (instances in view,
 goal's visibility) are bookkeeping. Every method gives a small label image, a geom label per sample on a grid
 through the frame's pixel centres, whose label shares stand for the instances' pixel fractions:
 
-- `merged` (the default): a segmentation pass at `resolution` pixels (the frame's longer side) of a stand-in model
-  (`merged_mjcf`): each instance or person one mesh, tessellated as MuJoCo draws its primitives, every wall one
-  mesh, no floor or ceiling. On llvmpipe a pass costs about 10 us per geom drawn beside its pixels, and an instance
-  is a handful of primitives, so this draws the same labels (all but a rare edge pixel) for about 0.6x the cost
-  of the same pass over the rendered model;
+- `merged` (the default): a segmentation pass at `resolution` pixels (the frame's longer side) of stand-ins that
+  the rendered model carries in a geom group of their own (`add_stand_ins`): each instance or person one mesh,
+  tessellated as MuJoCo draws its primitives, every wall one mesh, no floor or ceiling. On llvmpipe a pass costs
+  about 10 us per geom drawn beside its pixels, and an instance is a handful of primitives, so this draws the same
+  labels (all but a rare edge pixel) for about 0.6x the cost of the same pass over the rendered geoms; it shares
+  the RGB pass's kinematics, frustum test and render context;
 - `segmentation`: the segmentation pass of the rendered model itself, right after the RGB pass, reusing its scene
   update; `resolution: None` draws it at the frame's own size, the reference the cheap settings are checked
   against;
@@ -64,17 +65,20 @@ class CulledView:
                 & (np.abs(local[:, 0]) * cos_x - ahead * sin_x <= radius)
                 & (np.abs(local[:, 1]) * cos_y - ahead * sin_y <= radius))
 
-    def update(self, model: mujoco.MjModel, data: mujoco.MjData, scene: mujoco.MjvScene) -> np.ndarray:
-        """Fill `scene` with the geoms in view of the posed `data` (kinematics and camlight done); their ids."""
+    def update(self, model: mujoco.MjModel, data: mujoco.MjData, scene: mujoco.MjvScene,
+               option: mujoco.MjvOption | None = None, in_view: np.ndarray | None = None) -> np.ndarray:
+        """Fill `scene` with the geoms in view of the posed `data` (kinematics and camlight done) that `option`
+        (default: the RGB pass's) draws; returns the in-view mask, which another pass of the same state reuses."""
         groups = model.geom_group.copy()
-        in_view = self.in_view(model, data)
+        if in_view is None:
+            in_view = self.in_view(model, data)
         model.geom_group[~in_view] = HIDDEN_GROUP
         try:
-            mujoco.mjv_updateScene(model, data, self.option, None, self.camera, mujoco.mjtCatBit.mjCAT_ALL.value,
-                                   scene)
+            mujoco.mjv_updateScene(model, data, option or self.option, None, self.camera,
+                                   mujoco.mjtCatBit.mjCAT_ALL.value, scene)
         finally:
             model.geom_group[:] = groups
-        return np.flatnonzero(in_view)
+        return in_view
 
 
 def id_labels(scene: mujoco.MjvScene, geom_label: np.ndarray, drawn: np.ndarray | None = None) -> np.ndarray:
@@ -226,113 +230,70 @@ def primitive_mesh(geom_type: int, size: np.ndarray) -> tuple[np.ndarray, np.nda
     return shifted, faces
 
 
-def _floats(values: np.ndarray) -> str:
-    """Numbers as MJCF text (rounded in C: formatting thousands of vertices one by one takes tens of ms)."""
-    flat = np.asarray(values, dtype=float).ravel().tolist()
-    return ("%.5f " * len(flat) % tuple(flat)).rstrip()
+STAND_IN_GROUP = 4  # the stand-ins' geom group: drawn only by the label pass (MjvOption skips 3-5 by default)
 
 
-NO_CONTACT = 'contype="0" conaffinity="0"'  # drawn only: the compiler then skips the meshes' convex hulls
-
-
-def merged_mjcf(model: mujoco.MjModel, geom_label: np.ndarray, cols: int, rows: int) -> tuple[str, list[int]]:
-    """A stand-in model for visibility: one mesh per labelled body, one mesh for every wall, no floor or ceiling.
+def add_stand_ins(spec: mujoco.MjSpec, model: mujoco.MjModel, geom_label: np.ndarray) -> None:
+    """Add to `spec` (compiled as `model`) a stand-in for visibility: one mesh per labelled body, in that body, and
+    one mesh for every wall, all in `STAND_IN_GROUP`, drawn by no RGB pass and touching nothing.
 
     Instances are a handful of primitives each, and on llvmpipe a pass costs per geom drawn, so drawing each
     instance as one geom makes the segmentation pass several times cheaper for the same pixels. Floors and
     ceilings lie outside the band [0, wall top] that holds every instance and the camera: they can hide nothing.
-    Returns the MJCF and the label of each geom in it, in geom order.
+    The stand-ins live in the rendered model itself, so the label pass shares its kinematics, frustum test and
+    render context (a second model cost a second of each, and switching contexts cost llvmpipe about 0.2 ms).
     """
     data = mujoco.MjData(model)
     mujoco.mj_kinematics(model, data)
     rot = np.empty(9)
-    bodies: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}
-    walls: list[tuple[np.ndarray, np.ndarray]] = []
+    parts: dict[int, list[tuple[np.ndarray, np.ndarray]]] = {}  # body id (0: the walls, in the world) -> meshes
     for g in range(model.ngeom):
         verts, faces = primitive_mesh(int(model.geom_type[g]), model.geom_size[g])
         if geom_label[g] >= 0:  # in its body's frame
             mujoco.mju_quat2Mat(rot, model.geom_quat[g])
-            bodies.setdefault(int(model.geom_bodyid[g]), []).append((verts @ rot.reshape(3, 3).T + model.geom_pos[g],
-                                                                     faces))
+            parts.setdefault(int(model.geom_bodyid[g]), []).append((verts @ rot.reshape(3, 3).T + model.geom_pos[g],
+                                                                    faces))
         else:  # in the world's
             world = verts @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
             if world[:, 2].max() > 1e-6 and world[:, 2].min() < WALL_HEIGHT - 1e-6:
-                walls.append((world, faces))
-
-    def mesh(name: str, parts: list[tuple[np.ndarray, np.ndarray]]) -> str:
-        offsets = np.cumsum([0] + [len(v) for v, _ in parts[:-1]])
-        verts = np.concatenate([v for v, _ in parts])
-        faces = np.concatenate([f + o for (_, f), o in zip(parts, offsets, strict=True)])
-        return (f'<mesh name="{name}" vertex="{_floats(verts)}" '
-                f'face="{" ".join(map(str, faces.ravel().tolist()))}"/>')
-
-    assets = [mesh(f"body{b}", parts) for b, parts in bodies.items()]
-    labels = [int(geom_label[model.body_geomadr[b]]) for b in bodies]
-    mocap = {b: ' mocap="true"' if model.body_mocapid[b] >= 0 else "" for b in bodies}  # people move per step
-    xml = [f'<body name="body{b}" pos="{_floats(model.body_pos[b])}" quat="{_floats(model.body_quat[b])}"{mocap[b]}>'
-           f'<geom type="mesh" mesh="body{b}" {NO_CONTACT}/></body>' for b in bodies]
-    if walls:
-        assets.append(mesh("walls", walls))
-        xml.insert(0, f'<geom type="mesh" mesh="walls" {NO_CONTACT}/>')
-        labels.insert(0, -1)
-    cam = model.camera("head")
-    robot = int(model.cam_bodyid[cam.id])
-    xml.append(f'<body name="body{robot}" pos="{_floats(model.body_pos[robot])}" mocap="true">'
-               f'<camera name="head" pos="{_floats(model.cam_pos[cam.id])}" quat="{_floats(model.cam_quat[cam.id])}" '
-               f'fovy="{float(model.cam_fovy[cam.id]):.6f}"/></body>')
-    return f"""<mujoco>
-  <statistic extent="{model.stat.extent:.6f}" center="0 0 0"/>
-  <visual>
-    <global offwidth="{cols}" offheight="{rows}"/>
-    <quality offsamples="0" shadowsize="0"/>
-    <map znear="{model.vis.map.znear:.6f}" zfar="{model.vis.map.zfar:.6f}"/>
-  </visual>
-  <asset>{"".join(assets)}</asset>
-  <worldbody>{"".join(xml)}</worldbody>
-</mujoco>
-""", labels
+                parts.setdefault(0, []).append((world, faces))
+    spec.stat.extent, spec.stat.center = model.stat.extent, model.stat.center  # the RGB pass's clip planes kept
+    for body_id, meshes in sorted(parts.items()):
+        offsets = np.cumsum([0] + [len(v) for v, _ in meshes[:-1]])
+        mesh = spec.add_mesh()
+        mesh.name = f"stand_in/{body_id}"
+        mesh.uservert = np.concatenate([v for v, _ in meshes]).ravel().tolist()
+        mesh.userface = np.concatenate([f + o for (_, f), o in zip(meshes, offsets, strict=True)]).ravel().tolist()
+        body = spec.worldbody if body_id == 0 else spec.body(model.body(body_id).name)
+        geom = body.add_geom()
+        geom.name, geom.type, geom.meshname = f"stand_in/{body_id}", mujoco.mjtGeom.mjGEOM_MESH, mesh.name
+        geom.group, geom.contype, geom.conaffinity = STAND_IN_GROUP, 0, 0  # drawn only: no convex hull is made
 
 
-class MergedView:
-    """The segmentation pass drawn from `merged_mjcf`'s stand-in model, posed as the rendered model is posed."""
+class StandInPass:
+    """The segmentation pass of the stand-ins alone, on a (rows, cols) grid of the world's own framebuffer."""
 
-    def __init__(self, model: mujoco.MjModel, geom_label: np.ndarray, cols: int, rows: int) -> None:
-        xml, labels = merged_mjcf(model, geom_label, cols, rows)
-        self.model = mujoco.MjModel.from_xml_string(xml)
-        self.data = mujoco.MjData(self.model)
-        self.geom_label = np.append(np.array(labels, dtype=np.int64), -1)
-        # mocap ids of the rendered model's mocap bodies (robot, people) in the stand-in, by name
-        self._mocap = np.array([model.body_mocapid[int(self.model.body(b).name.removeprefix("body"))]
-                                for b in range(self.model.nbody) if self.model.body_mocapid[b] >= 0])
-        self._order = np.array([self.model.body_mocapid[b] for b in range(self.model.nbody)
-                                if self.model.body_mocapid[b] >= 0])
-        self.scene = mujoco.MjvScene(self.model, maxgeom=self.model.ngeom + 8)
-        self._view = CulledView(self.model, "head", cols, rows)
-        self._rect = mujoco.MjrRect(0, 0, cols, rows)
-        self._shape = (rows, cols, 3)
-        self._mjr: mujoco.MjrContext | None = None
+    def __init__(self, model: mujoco.MjModel, cols: int, rows: int) -> None:
+        self.option = mujoco.MjvOption()
+        for groups in (self.option.geomgroup, self.option.sitegroup, self.option.jointgroup, self.option.tendongroup,
+                       self.option.actuatorgroup, self.option.flexgroup, self.option.skingroup):
+            groups[:] = 0
+        self.option.geomgroup[STAND_IN_GROUP] = 1
+        self.stand_ins = model.geom_group == STAND_IN_GROUP
+        self.scene = mujoco.MjvScene(model, maxgeom=int(self.stand_ins.sum()) + 8)
         flags = self.scene.flags  # this scene is only ever drawn in segmentation colours
         flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
+        self._rect = mujoco.MjrRect(0, 0, cols, rows)
+        self._shape = (rows, cols, 3)
 
-    def label_pass(self, data: mujoco.MjData) -> LabelPass:
-        """The label pass of `data`'s state (its mocap bodies copied over), in the GL context made current."""
-        self.data.mocap_pos[self._order] = data.mocap_pos[self._mocap]
-        self.data.mocap_quat[self._order] = data.mocap_quat[self._mocap]
-        mujoco.mj_kinematics(self.model, self.data)
-        mujoco.mj_camlight(self.model, self.data)
-        drawn = self._view.update(self.model, self.data, self.scene)
-        if not (self.geom_label[drawn] >= 0).any():  # only walls in view: nothing to label, nothing to draw
+    def label_pass(self, model: mujoco.MjModel, data: mujoco.MjData, view: CulledView, in_view: np.ndarray,
+                   geom_label: np.ndarray, con: mujoco.MjrContext) -> LabelPass:
+        """The label pass of the state the RGB pass drew (`in_view`: its frustum test), in `con` made current."""
+        drawn = np.flatnonzero(in_view & self.stand_ins)
+        if not (geom_label[drawn] >= 0).any():  # only walls in view: nothing to label, nothing to draw
             return LabelPass(image=np.full(self._shape[:2], -1, dtype=LABEL_DTYPE))
-        if self._mjr is None:
-            self._mjr = mujoco.MjrContext(self.model, mujoco.mjtFontScale.mjFONTSCALE_50.value)
-        mujoco.mjr_setBuffer(mujoco.mjtFramebuffer.mjFB_OFFSCREEN.value, self._mjr)
-        mujoco.mjr_render(self._rect, self.scene, self._mjr)
+        view.update(model, data, self.scene, self.option, in_view)
+        mujoco.mjr_render(self._rect, self.scene, con)
         pixels = np.empty(self._shape, dtype=np.uint8)  # its own buffer: a pass outlives the next one
-        mujoco.mjr_readPixels(pixels, None, self._rect, self._mjr)
-        return LabelPass(pixels, id_labels(self.scene, self.geom_label, drawn))
-
-    def close(self) -> None:
-        """Free the render context (the GL context it lives in made current by the caller)."""
-        if self._mjr is not None:
-            self._mjr.free()
-            self._mjr = None
+        mujoco.mjr_readPixels(pixels, None, self._rect, con)
+        return LabelPass(pixels, id_labels(self.scene, geom_label, drawn))

@@ -13,7 +13,7 @@ from sim.layout import Layout
 from sim.metrics import MIN_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS, PARKED_Z, PERSON_SLOTS, CameraPreset, build_mjcf
 from sim.records import Pose, VisibleInstance, wrap
-from sim.visibility import CulledView, LabelPass, MergedView, RayGrid, VisibilityConfig, id_labels
+from sim.visibility import CulledView, LabelPass, RayGrid, StandInPass, VisibilityConfig, add_stand_ins, id_labels
 
 MIN_VISIBLE_FRACTION = MIN_VIEW_FRACTION  # one threshold for "visible" everywhere: about 100 px at 224x224
 RAY_CUTOFF = 50.0  # metres, the far clipping plane: rays see what the camera sees
@@ -43,7 +43,11 @@ class World:
         self.layout = layout
         self.camera: CameraPreset = CAMERA_PRESETS[camera]
         self.width, self.height = width, height
-        self.model = mujoco.MjModel.from_xml_string(build_mjcf(layout, self.camera, width, height))
+        spec = mujoco.MjSpec.from_string(build_mjcf(layout, self.camera, width, height))
+        rendered = spec.compile()
+        body_label = self._body_labels(rendered)
+        add_stand_ins(spec, rendered, body_label[rendered.geom_bodyid])
+        self.model = spec.compile()  # the same bodies, and the same RGB frames, with the stand-ins added
         self.data = mujoco.MjData(self.model)
         self.visibility = visibility or VisibilityConfig()
         self._gl: mujoco.GLContext | None = None
@@ -54,22 +58,27 @@ class World:
         self._robot_mocap = self.model.body_mocapid[self.model.body("robot").id]
         self._person_mocap = [self.model.body_mocapid[self.model.body(f"person/{k}").id]
                               for k in range(PERSON_SLOTS)]
-        # geom id -> index into `labels` (instances first, then people); -1 for walls and floors
         self.labels: list[tuple[str, str, str, str]] = [
             (i.instance_id, i.category, i.color, i.room_id) for i in layout.instances
         ] + [(f"person_{k}", "person", "", "") for k in range(PERSON_SLOTS)]
-        body_label = np.full(self.model.nbody, -1, dtype=np.int64)
-        for k, inst in enumerate(layout.instances):
-            body_label[self.model.body(f"inst/{inst.instance_id}").id] = k
-        for k in range(PERSON_SLOTS):
-            body_label[self.model.body(f"person/{k}").id] = len(layout.instances) + k
-        self._geom_label = np.append(body_label[self.model.geom_bodyid], -1)  # index -1 (background) -> -1
+        # geom id -> index into `labels`, stand-ins as their bodies; -1 for walls, floors and index -1 (background)
+        self._geom_label = np.append(body_label[self.model.geom_bodyid], -1)
         self._ray_grids: dict[VisibilityConfig, RayGrid] = {}
-        self._merged: dict[tuple[int, int], MergedView] = {}
-        self._drawn = np.arange(self.model.ngeom)  # model geoms in the scene of the last render
+        self._stand_in_passes: dict[tuple[int, int], StandInPass] = {}
+        self._rgb_geoms = self._view.option.geomgroup[self.model.geom_group] != 0  # what an RGB pass may draw
+        self._in_view = np.ones(self.model.ngeom, dtype=bool)  # the frustum test of the last render
         self._centers = np.array([[i.x, i.y] for i in layout.instances] + [[0.0, 0.0]] * PERSON_SLOTS)
         self._as_built = (self.model.geom_rgba.copy(), list(self.labels))
         self.park_everyone()
+
+    def _body_labels(self, model: mujoco.MjModel) -> np.ndarray:
+        """Body id -> index into `labels` (instances first, then people); -1 for the rest."""
+        body_label = np.full(model.nbody, -1, dtype=np.int64)
+        for k, inst in enumerate(self.layout.instances):
+            body_label[model.body(f"inst/{inst.instance_id}").id] = k
+        for k in range(PERSON_SLOTS):
+            body_label[model.body(f"person/{k}").id] = len(self.layout.instances) + k
+        return body_label
 
     def reset(self) -> None:
         """Back to the state as built (people parked, undressed): a reused world renders as a fresh one would."""
@@ -94,8 +103,6 @@ class World:
     def close(self) -> None:
         if self._mjr is not None:
             self._gl.make_current()
-            for view in self._merged.values():
-                view.close()
             self._mjr.free()
             self._mjr = self._gl = None
 
@@ -154,7 +161,7 @@ class World:
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
         con = self._context()
-        self._drawn = self._view.update(self.model, self.data, self._scene)
+        self._in_view = self._view.update(self.model, self.data, self._scene)
         rgb = np.empty((self.height, self.width, 3), dtype=np.uint8)
         mujoco.mjr_render(self._rect, self._scene, con)
         mujoco.mjr_readPixels(rgb, None, self._rect, con)
@@ -175,14 +182,14 @@ class World:
                                                       self.height, self._view.option.geomgroup)
             return LabelPass(image=self._ray_grids[visibility].labels(self.data, self._geom_label, RAY_CUTOFF))
         if visibility.method == "merged":
-            if (cols, rows) not in self._merged:
-                self._merged[cols, rows] = MergedView(self.model, self._geom_label, cols, rows)
-            if con is None:
-                self._context()
-            return self._merged[cols, rows].label_pass(self.data)
+            if (cols, rows) not in self._stand_in_passes:
+                self._stand_in_passes[cols, rows] = StandInPass(self.model, cols, rows)
+            return self._stand_in_passes[cols, rows].label_pass(self.model, self.data, self._view, self._in_view,
+                                                                 self._geom_label, con or self._context())
         pixels = np.empty((rows, cols, 3), dtype=np.uint8)
         self._id_pass(mujoco.MjrRect(0, 0, cols, rows), con or self._context(), pixels, None)
-        return LabelPass(pixels, id_labels(self._scene, self._geom_label, self._drawn))
+        drawn = np.flatnonzero(self._in_view & self._rgb_geoms)
+        return LabelPass(pixels, id_labels(self._scene, self._geom_label, drawn))
 
     def _id_pass(self, rect: mujoco.MjrRect, con: mujoco.MjrContext, rgb: np.ndarray | None,
                  depth: np.ndarray | None) -> None:
