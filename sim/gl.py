@@ -6,11 +6,17 @@ import os
 # handing every pass to one thread of its own and waiting for it: the same bytes for about 5 % less CPU a frame.
 # Render processes take one core each and scale by process.
 RASTER_THREADS = 0
+# BLAS threads per render process. numpy's and scipy's OpenBLAS each start a thread per further core when they load
+# and keep them spinning after a call; in a process that renders on one core they only burn CPU (0.1-0.3 of 8-9
+# CPU-seconds, 1-3 %, over 64 expert rollouts). Read when the libraries load: set before numpy is imported.
+BLAS_THREADS = 1
 
 
 def configure(threads: int | None = None) -> None:
-    """Default to EGL; `threads` pins llvmpipe's rasterizer threads (render processes use RASTER_THREADS)."""
+    """Default to EGL and to one BLAS thread; `threads` pins llvmpipe's rasterizer threads (render processes use
+    RASTER_THREADS). A value the environment already holds is kept, but for `threads`."""
     os.environ.setdefault("MUJOCO_GL", "egl")
+    os.environ.setdefault("OPENBLAS_NUM_THREADS", str(BLAS_THREADS))
     if os.environ["MUJOCO_GL"] == "osmesa":
         os.environ["PYOPENGL_PLATFORM"] = "osmesa"  # mujoco.egl may have set it to egl in a parent process
     if threads is None:

@@ -240,3 +240,31 @@ def test_unit_markers_report_the_worker_and_its_peak_rss(reference: dict) -> Non
     timings = reference["timings"]
     assert timings["executor"] == {"kind": "local", "workers": 1}
     assert timings["worker_processes"] == 1 and timings["worker_peak_rss_mib"] > 50
+
+
+def _blas_and_threads(_: int) -> tuple[str | None, str | None, int]:
+    """In a render worker: its BLAS and llvmpipe thread settings, and its unnamed threads (OpenBLAS's bear the
+    process's name; pyarrow's allocator, Ray and the like name theirs) after a matmul large enough for them."""
+    import numpy as np
+
+    a = np.ones((400, 400))
+    _ = a @ a
+    process = Path("/proc/self/comm").read_text()
+    unnamed = sum(Path(f"/proc/self/task/{t}/comm").read_text() == process for t in os.listdir("/proc/self/task"))
+    return os.environ.get("OPENBLAS_NUM_THREADS"), os.environ.get("LP_NUM_THREADS"), unnamed
+
+
+def test_render_workers_run_one_blas_thread(ray_cluster: None, monkeypatch: pytest.MonkeyPatch) -> None:
+    """A render process uses one core: OpenBLAS threads would only spin (1-3 % of a rollout's CPU). A spawned
+    local worker has no thread beside its own even after a large matmul (on more than one core, a worker told to
+    use two BLAS threads has more); a Ray worker gets the same settings."""
+    with LocalProcessExecutor(1) as local:
+        assert list(local.map_unordered(_blas_and_threads, [0])) == [("1", "0", 1)]
+        if (os.cpu_count() or 1) > 1:
+            monkeypatch.setenv("OPENBLAS_NUM_THREADS", "2")  # kept: the environment's own value wins
+            [(blas, _, unnamed)] = local.map_unordered(_blas_and_threads, [0])
+            assert blas == "2" and unnamed > 1
+            monkeypatch.delenv("OPENBLAS_NUM_THREADS")
+    with RayExecutor(workers=1) as remote:
+        blas, raster, _ = next(iter(remote.map_unordered(_blas_and_threads, [0])))
+    assert (blas, raster) == ("1", "0")

@@ -164,7 +164,8 @@ def _remote_traceback(error: BaseException) -> str:
 
 def _init_worker(driver_pid: int) -> None:
     """Worker initializer: die with the driver (a killed build leaves no worker writing into its output), and
-    headless GL rasterized on the rendering thread (imports sim, which imports no MuJoCo yet)."""
+    headless GL rasterized on the rendering thread and one BLAS thread (imports sim, which imports no MuJoCo and no
+    numpy yet)."""
     die_with_parent(driver_pid)
     from sim.gl import RASTER_THREADS, configure
 
@@ -184,10 +185,11 @@ def die_with_parent(parent_pid: int) -> None:
 
 
 def worker_env() -> dict[str, str]:
-    """Environment of every Ray worker: headless GL, llvmpipe rasterizing on the rendering thread."""
-    from sim.gl import RASTER_THREADS
+    """Environment of every Ray worker: headless GL, llvmpipe rasterizing on the rendering thread, one BLAS thread."""
+    from sim.gl import BLAS_THREADS, RASTER_THREADS
 
-    return {"LP_NUM_THREADS": str(RASTER_THREADS), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl")}
+    return {"LP_NUM_THREADS": str(RASTER_THREADS), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+            "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", str(BLAS_THREADS))}
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
