@@ -130,6 +130,7 @@ def machine_info() -> dict:
         "cpu": cpu, "cpu_count": os.cpu_count(), "python": platform.python_version(), "mujoco": mujoco.__version__,
         "platform": platform.platform(), "mujoco_gl": os.environ.get("MUJOCO_GL"),
         "lp_num_threads": os.environ.get("LP_NUM_THREADS"),
+        "openblas_num_threads": os.environ.get("OPENBLAS_NUM_THREADS"),
     }
 
 
