@@ -12,17 +12,22 @@ RASTER_THREADS = 0
 BLAS_THREADS = 1
 
 
+def render_env() -> dict[str, str]:
+    """The settings a render process runs with (a Ray worker gets them as its environment): EGL and one BLAS
+    thread unless the environment says otherwise, llvmpipe rasterizing on the rendering thread."""
+    return {"MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
+            "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", str(BLAS_THREADS)),
+            "LP_NUM_THREADS": str(RASTER_THREADS)}
+
+
 def configure(threads: int | None = None) -> None:
-    """Default to EGL and to one BLAS thread; `threads` pins llvmpipe's rasterizer threads (render processes use
-    RASTER_THREADS). A value the environment already holds is kept, but for `threads`."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("OPENBLAS_NUM_THREADS", str(BLAS_THREADS))
+    """Default to `render_env()`'s settings, keeping what the environment already holds; `threads` pins llvmpipe's
+    rasterizer threads (render processes use RASTER_THREADS)."""
+    for name, value in render_env().items():
+        os.environ.setdefault(name, value)
     if os.environ["MUJOCO_GL"] == "osmesa":
         os.environ["PYOPENGL_PLATFORM"] = "osmesa"  # mujoco.egl may have set it to egl in a parent process
-    if threads is None:
-        os.environ.setdefault("LP_NUM_THREADS", str(RASTER_THREADS))
-    else:
+    if threads is not None:
         os.environ["LP_NUM_THREADS"] = str(threads)
-
 
 configure()

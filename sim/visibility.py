@@ -271,9 +271,11 @@ def add_stand_ins(spec: mujoco.MjSpec, model: mujoco.MjModel, geom_label: np.nda
 
 
 class StandInPass:
-    """The segmentation pass of the stand-ins alone, on a (rows, cols) grid of the world's own framebuffer."""
+    """The segmentation pass of the stand-ins alone, on a (rows, cols) grid of the world's own framebuffer, framed
+    by the world's camera (`view`); `geom_label` maps the model's geoms to labels."""
 
-    def __init__(self, model: mujoco.MjModel, cols: int, rows: int) -> None:
+    def __init__(self, model: mujoco.MjModel, view: CulledView, geom_label: np.ndarray, cols: int, rows: int) -> None:
+        self.model, self.view, self.geom_label = model, view, geom_label
         self.option = mujoco.MjvOption()
         for groups in (self.option.geomgroup, self.option.sitegroup, self.option.jointgroup, self.option.tendongroup,
                        self.option.actuatorgroup, self.option.flexgroup, self.option.skingroup):
@@ -286,14 +288,13 @@ class StandInPass:
         self._rect = mujoco.MjrRect(0, 0, cols, rows)
         self._shape = (rows, cols, 3)
 
-    def label_pass(self, model: mujoco.MjModel, data: mujoco.MjData, view: CulledView, in_view: np.ndarray,
-                   geom_label: np.ndarray, con: mujoco.MjrContext) -> LabelPass:
+    def label_pass(self, data: mujoco.MjData, in_view: np.ndarray, con: mujoco.MjrContext) -> LabelPass:
         """The label pass of the state the RGB pass drew (`in_view`: its frustum test), in `con` made current."""
         drawn = np.flatnonzero(in_view & self.stand_ins)
-        if not (geom_label[drawn] >= 0).any():  # only walls in view: nothing to label, nothing to draw
+        if not (self.geom_label[drawn] >= 0).any():  # only walls in view: nothing to label, nothing to draw
             return LabelPass(image=np.full(self._shape[:2], -1, dtype=LABEL_DTYPE))
-        view.update(model, data, self.scene, self.option, in_view)
+        self.view.update(self.model, data, self.scene, self.option, in_view)
         mujoco.mjr_render(self._rect, self.scene, con)
         pixels = np.empty(self._shape, dtype=np.uint8)  # its own buffer: a pass outlives the next one
         mujoco.mjr_readPixels(pixels, None, self._rect, con)
-        return LabelPass(pixels, id_labels(self.scene, geom_label, drawn))
+        return LabelPass(pixels, id_labels(self.scene, self.geom_label, drawn))

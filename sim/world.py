@@ -183,9 +183,8 @@ class World:
             return LabelPass(image=self._ray_grids[visibility].labels(self.data, self._geom_label, RAY_CUTOFF))
         if visibility.method == "merged":
             if (cols, rows) not in self._stand_in_passes:
-                self._stand_in_passes[cols, rows] = StandInPass(self.model, cols, rows)
-            return self._stand_in_passes[cols, rows].label_pass(self.model, self.data, self._view, self._in_view,
-                                                                 self._geom_label, con or self._context())
+                self._stand_in_passes[cols, rows] = StandInPass(self.model, self._view, self._geom_label, cols, rows)
+            return self._stand_in_passes[cols, rows].label_pass(self.data, self._in_view, con or self._context())
         pixels = np.empty((rows, cols, 3), dtype=np.uint8)
         self._id_pass(mujoco.MjrRect(0, 0, cols, rows), con or self._context(), pixels, None)
         drawn = np.flatnonzero(self._in_view & self._rgb_geoms)

@@ -186,10 +186,9 @@ def die_with_parent(parent_pid: int) -> None:
 
 def worker_env() -> dict[str, str]:
     """Environment of every Ray worker: headless GL, llvmpipe rasterizing on the rendering thread, one BLAS thread."""
-    from sim.gl import BLAS_THREADS, RASTER_THREADS
+    from sim.gl import render_env
 
-    return {"LP_NUM_THREADS": str(RASTER_THREADS), "MUJOCO_GL": os.environ.get("MUJOCO_GL", "egl"),
-            "OPENBLAS_NUM_THREADS": os.environ.get("OPENBLAS_NUM_THREADS", str(BLAS_THREADS))}
+    return render_env()
 
 
 _ANSI = re.compile(r"\x1b\[[0-9;]*m")
