@@ -20,7 +20,7 @@ import numpy as np
 from sim.catalog import ROOM_FURNITURE
 from sim.geometry import wrap
 from sim.layout import Layout, Room
-from sim.planning import NavGrid, drive_poses
+from sim.planning import Field, NavGrid, drive_poses
 from sim.records import Pose
 
 UNLIKELY_PRIOR = 0.05  # the chance given to a category in a room type whose furniture list lacks it
@@ -47,26 +47,17 @@ class SearchFacts:
     reason: str = ""  # why: "start" (look around first), "prior", "nearest", "goal_seen", "exhausted"
 
 
-@dataclass
-class Explorer:
-    """Legs of a search, one at a time: `next_leg` from the robot's pose, while the goal has not been seen."""
+class SearchMap:
+    """What a search knows of an apartment before it starts, the same for every exploring episode of the scene and so
+    made once: each room's look-around point (the free reachable cell nearest its middle, `ROOM_MARGIN` from its
+    walls) and, on first use, the expert field down to it (a Dijkstra over the whole grid, about 3 ms)."""
 
-    layout: Layout
-    grid: NavGrid
-    reachable: np.ndarray
-    category: str
-    spacing: float
-    turn_step: float
-    look_turns: int  # turn steps of one look-around (a full turn less the field of view)
-    rng: np.random.Generator
-    searched: list[str] = field(default_factory=list)
-    facts: SearchFacts = field(default_factory=SearchFacts)
-    _points: dict[str, tuple[float, float]] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        free = np.argwhere(self.grid.free & self.reachable)
-        xy = np.array([self.grid.point(int(r), int(c)) for r, c in free]) if len(free) else np.zeros((0, 2))
-        for room in self.layout.rooms:
+    def __init__(self, layout: Layout, grid: NavGrid, reachable: np.ndarray) -> None:
+        self.layout, self.grid = layout, grid
+        self.points: dict[str, tuple[float, float]] = {}
+        self._fields: dict[str, Field] = {}
+        xy = grid.points(np.argwhere(grid.free & reachable))
+        for room in layout.rooms:
             rect = room.rect
             inside = ((xy[:, 0] >= rect.x0 + ROOM_MARGIN) & (xy[:, 0] <= rect.x1 - ROOM_MARGIN)
                       & (xy[:, 1] >= rect.y0 + ROOM_MARGIN) & (xy[:, 1] <= rect.y1 - ROOM_MARGIN))
@@ -74,7 +65,28 @@ class Explorer:
                 cx, cy = rect.center
                 pts = xy[inside]
                 k = int(np.argmin(np.hypot(pts[:, 0] - cx, pts[:, 1] - cy)))
-                self._points[room.room_id] = (float(pts[k, 0]), float(pts[k, 1]))
+                self.points[room.room_id] = (float(pts[k, 0]), float(pts[k, 1]))
+
+    def field_to(self, room_id: str) -> Field:
+        """The expert field down to the room's look-around point: its tree walks any cell's path there."""
+        if room_id not in self._fields:
+            point = self.points[room_id]
+            self._fields[room_id] = self.grid.field(np.array([self.grid.cell(*point)]), expert=True)
+        return self._fields[room_id]
+
+
+@dataclass
+class Explorer:
+    """Legs of a search, one at a time: `next_leg` from the robot's pose, while the goal has not been seen."""
+
+    search_map: SearchMap
+    category: str
+    spacing: float
+    turn_step: float
+    look_turns: int  # turn steps of one look-around (a full turn less the field of view)
+    rng: np.random.Generator
+    searched: list[str] = field(default_factory=list)
+    facts: SearchFacts = field(default_factory=SearchFacts)
 
     def _look_around(self, poses: list[Pose]) -> None:
         sign = 1.0 if self.rng.random() < 0.5 else -1.0
@@ -83,7 +95,7 @@ class Explorer:
             poses.append(Pose(x, y, float(wrap(yaw + sign * k * self.turn_step))))
 
     def _room_of(self, pose: Pose) -> Room | None:
-        return self.layout.room_at(pose.x, pose.y)
+        return self.search_map.layout.room_at(pose.x, pose.y)
 
     def next_leg(self, pose: Pose) -> list[Pose]:
         """Poses after `pose` for the next leg of the search; empty when every room has been searched."""
@@ -96,14 +108,14 @@ class Explorer:
             self._look_around(poses)
             return poses[1:]
         ruled_out = tuple(self.searched)
-        here = np.array([self.grid.cell(pose.x, pose.y)])
-        fld = self.grid.field(here, expert=True)
+        grid, points = self.search_map.grid, self.search_map.points
+        fld = grid.field(np.array([grid.cell(pose.x, pose.y)]), expert=True)
         options = []
-        for room in self.layout.rooms:
-            point = self._points.get(room.room_id)
+        for room in self.search_map.layout.rooms:
+            point = points.get(room.room_id)
             if room.room_id in self.searched or point is None:
                 continue
-            distance = self.grid.distance(fld, *point)
+            distance = grid.distance(fld, *point)
             if math.isfinite(distance):
                 appeal = category_prior(self.category, room.room_type) / (1.0 + distance / DISTANCE_SCALE)
                 options.append((-appeal, distance, room.room_id, point))
@@ -120,7 +132,7 @@ class Explorer:
         self.facts = SearchFacts(tuple(self.searched[:-1]), ruled_out, room_id,
                                  "nearest" if room_id == nearest[2] else "prior")
         # down the field of the room's point from here: the path from here to the point
-        raw = self.grid.path(self.grid.field(np.array([self.grid.cell(*point)]), expert=True), pose.x, pose.y)
-        poses = drive_poses(self.grid, pose, raw, self.spacing, self.turn_step)
+        raw = grid.path(self.search_map.field_to(room_id), pose.x, pose.y)
+        poses = drive_poses(grid, pose, raw, self.spacing, self.turn_step)
         self._look_around(poses)
         return poses[1:]

@@ -73,6 +73,11 @@ class NavGrid:
     def point(self, r: int, c: int) -> tuple[float, float]:
         return (self.bounds.x0 + (c + 0.5) * self.res, self.bounds.y0 + (r + 0.5) * self.res)
 
+    def points(self, cells: np.ndarray) -> np.ndarray:
+        """`point` of many (N, 2) row/col cells at once, as (N, 2) world points (the same floats)."""
+        return np.stack([self.bounds.x0 + (cells[:, 1] + 0.5) * self.res,
+                         self.bounds.y0 + (cells[:, 0] + 0.5) * self.res], axis=1)
+
     def is_free(self, x: float, y: float) -> bool:
         return bool(self.free[self.cell(x, y)])
 
@@ -152,8 +157,7 @@ class NavGrid:
         if node < 0 or not np.isfinite(fld.distance[r, c]):
             return np.zeros((0, 2))
         nodes = fld.walk(node)
-        rr, cc = np.divmod(self._cells[nodes], self.shape[1])
-        return np.stack([self.bounds.x0 + (cc + 0.5) * self.res, self.bounds.y0 + (rr + 0.5) * self.res], axis=1)
+        return self.points(np.stack(np.divmod(self._cells[nodes], self.shape[1]), axis=1))
 
     # --- line of sight and view points ----------------------------------------------------------------------
     def line_of_sight(self, blockers: np.ndarray, a: np.ndarray, b: tuple[float, float]) -> np.ndarray:
@@ -178,8 +182,7 @@ class NavGrid:
         cells = np.argwhere(window) + (r0, c0)
         if len(cells) == 0:
             return cells
-        xy = np.stack([self.bounds.x0 + (cells[:, 1] + 0.5) * self.res,
-                       self.bounds.y0 + (cells[:, 0] + 0.5) * self.res], axis=1)
+        xy = self.points(cells)
         dx = np.maximum(np.maximum(fp.x0 - xy[:, 0], 0), xy[:, 0] - fp.x1)
         dy = np.maximum(np.maximum(fp.y0 - xy[:, 1], 0), xy[:, 1] - fp.y1)
         near = np.hypot(dx, dy) <= VIEW_RADIUS

@@ -15,7 +15,7 @@ from dataclasses import dataclass, field
 import numpy as np
 
 from sim.config import RolloutConfig as RolloutConfig  # re-exported: where rollouts are, callers look
-from sim.explore import Explorer, SearchFacts
+from sim.explore import Explorer, SearchFacts, SearchMap
 from sim.geometry import to_robot_frame as to_robot_frame  # re-exported for the evaluator
 from sim.geometry import trajectory_labels, wrap
 from sim.layout import Layout, SceneConfig, generate_layout
@@ -47,6 +47,7 @@ class Scene:
     waypoints: Waypoints  # where people walk to, their fields cached for every episode in the scene
     world: World
     _fields: dict = field(default_factory=dict)
+    _search_map: SearchMap | None = None
 
     @classmethod
     def build(cls, seed: int, scene: SceneConfig | None = None, rollout: RolloutConfig | None = None) -> Scene:
@@ -68,6 +69,12 @@ class Scene:
             cells = np.concatenate([self.views[i] for i in instance_ids if i in self.views])
             self._fields[key] = self.grid.field(cells, expert=expert)
         return self._fields[key]
+
+    def search_map(self) -> SearchMap:
+        """The exploring expert's view of this apartment, shared by its exploring episodes."""
+        if self._search_map is None:
+            self._search_map = SearchMap(self.layout, self.grid, self.reachable)
+        return self._search_map
 
     def room_exits(self, room_id: str) -> int:
         return len(self.layout.doors_of(room_id))
@@ -195,7 +202,7 @@ def explorer_for(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig) -> Explore
     """The exploring expert of an episode, its turning direction seeded by the episode id."""
     hfov = CAMERA_PRESETS[cfg.camera].hfov_deg
     rng = np.random.default_rng(zlib.crc32(spec.episode_id.encode()))
-    return Explorer(scene.layout, scene.grid, scene.reachable, spec.goal.category, cfg.step_spacing, cfg.turn_step,
+    return Explorer(scene.search_map(), spec.goal.category, cfg.step_spacing, cfg.turn_step,
                     math.ceil((360.0 - hfov) / cfg.turn_step_deg), rng)
 
 
@@ -291,7 +298,7 @@ def with_goal_image(scene: Scene, spec: EpisodeSpec) -> GoalSpec:
     iid = spec.goal.instance_ids[0]
     inst = scene.layout.instance(iid)
     cells = scene.views[iid]
-    xy = np.array([scene.grid.point(int(r), int(c)) for r, c in cells])
+    xy = scene.grid.points(cells)
     dist = np.hypot(xy[:, 0] - inst.x, xy[:, 1] - inst.y)
     good = np.flatnonzero((dist >= 0.8) & (dist <= 1.6))
     k = int(good[len(good) // 2]) if len(good) else int(np.argmax(dist))

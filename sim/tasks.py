@@ -159,13 +159,19 @@ def _walk_path(rng: np.random.Generator, grid: NavGrid, waypoints: Waypoints, st
                legs: int) -> np.ndarray:
     """A person's route from `start` through `legs` random waypoints along shortest paths, smoothed. A new leg
     may not double back on the last one: people who turn around walk into whoever follows them. Each leg walks
-    the cached field of the waypoint it heads for, so a route costs no Dijkstra of its own."""
+    the cached field of the waypoint it heads for, so a route costs no Dijkstra of its own. A waypoint turned down
+    stays turned down until the route grows (the same route gives the same verdict), so a redrawn one costs nothing:
+    from a dead end most legs double back, and about half the draws were repeats."""
     route = np.asarray(start, dtype=float)[None, :]
     arriving: np.ndarray | None = None  # the heading the route arrives at its end with
+    turned_down: set[int] = set()  # waypoints that cannot extend the route as it stands
     for _ in range(legs):
         here = route[-1]
         for _attempt in range(20):
             k = int(rng.integers(len(waypoints)))
+            if k in turned_down:
+                continue
+            turned_down.add(k)
             goal = waypoints.point(k)
             if math.hypot(goal[0] - here[0], goal[1] - here[1]) < 3.0:
                 continue
@@ -178,6 +184,7 @@ def _walk_path(rng: np.random.Generator, grid: NavGrid, waypoints: Waypoints, st
             if len(route) == 1 or float(arriving @ _heading(leg, False)) > -0.2:
                 route = np.concatenate([route, leg[1:]])
                 arriving = None
+                turned_down.clear()
                 break
     return route
 
