@@ -33,10 +33,114 @@ import mujoco
 import numpy as np
 
 from sim.config import VisibilityConfig as VisibilityConfig  # re-exported: the method's settings
-from sim.layout import WALL_HEIGHT
+from sim.layout import WALL_HEIGHT, Layout
 
 HIDDEN_GROUP = 5  # a geom group MjvOption does not draw by default
 LABEL_DTYPE = np.int16  # label images: -1 (nothing labelled) or an index into World.labels
+
+
+PORTAL_MARGIN = 0.02  # metres each door's opening is widened by: float rounding never culls a visible geom
+WALL_CLEARANCE = 0.1  # metres: a camera nearer a wall or a doorway than this (the near plane is 0.02 m) culls nothing
+
+
+class Portals:
+    """Which geoms the walls hide from a camera, in plan view: the rooms are convex and the walls run from the
+    floor to the ceiling with full-height doorways, so from inside a room only that room and what shows through
+    its doorways (and through theirs, each narrowing the wedge of sight) can be seen.
+
+    The test is conservative, a superset of what is seen: a geom counts as seen when its bounding circle reaches
+    into the camera's room, or into another room and the wedge of sight into it. About a third of the geoms in the
+    view frustum lie behind walls, and on llvmpipe each costs its triangles whether its pixels survive or not.
+    """
+
+    def __init__(self, layout: Layout) -> None:
+        self.layout = layout
+        self._room_index = {room.room_id: k for k, room in enumerate(layout.rooms)}
+        self._rects = np.array([(r.rect.x0, r.rect.y0, r.rect.x1, r.rect.y1) for r in layout.rooms]).reshape(-1, 4)
+        # near a wall the near plane may reach past it; in a doorway the opening is seen from its own line
+        self._blockers = np.array([(r.x0, r.y0, r.x1, r.y1) for r in [*layout.walls, *(d.rect for d in layout.doors)]]
+                                  ).reshape(-1, 4)
+        self._doors: dict[int, list[tuple[int, tuple[tuple[float, float], tuple[float, float]]]]] = {
+            k: [] for k in range(len(layout.rooms))}
+        for door in layout.doors:  # the opening along the wall's centre line, widened by the margin
+            (cx, cy), half = door.center, door.width / 2 + PORTAL_MARGIN
+            ends = ((cx - half, cy), (cx + half, cy)) if door.axis == "x" else ((cx, cy - half), (cx, cy + half))
+            a, b = (self._room_index[r] for r in door.rooms)
+            self._doors[a].append((b, ends))
+            self._doors[b].append((a, ends))
+
+    def seen(self, camera_xy: np.ndarray, centers: np.ndarray, radii: np.ndarray) -> np.ndarray | None:
+        """Per bounding circle ((N, 2) centres, (N,) radii): may the camera at `camera_xy` see any of it? None when
+        the camera is in no room or near a wall or doorway, where the plan-view argument does not hold."""
+        x, y = float(camera_xy[0]), float(camera_xy[1])
+        room = self.layout.room_at(x, y)
+        if room is None or _distance_to_rects(camera_xy, self._blockers) < WALL_CLEARANCE:
+            return None
+        here = self._room_index[room.room_id]
+        wedges = self._wedges(here, x, y)
+        r = radii[:, None]
+        in_room = ((centers[:, :1] >= self._rects[:, 0] - r) & (centers[:, :1] <= self._rects[:, 2] + r)
+                   & (centers[:, 1:] >= self._rects[:, 1] - r) & (centers[:, 1:] <= self._rects[:, 3] + r))
+        seen = in_room[:, here]
+        if not wedges:
+            return seen
+        rooms, normals = zip(*wedges, strict=True)
+        # each wedge as three half-planes grown by the radius: left of its start, right of its end, ahead of the
+        # apex along its bisector (the last keeps a narrow wedge's grown half-planes from meeting behind the camera)
+        reach = (centers - camera_xy) @ np.array(normals).reshape(-1, 2).T >= -r
+        through = reach.reshape(len(centers), len(rooms), 3).all(axis=2) & in_room[:, list(rooms)]
+        return seen | through.any(axis=1)
+
+    def _wedges(self, here: int, x: float, y: float) -> list[tuple[int, tuple[float, ...]]]:
+        """(room, unit normals of its wedge's three half-planes) for every chain of doorways from room `here`."""
+        out = []
+        chains: list[tuple[tuple[int, ...], tuple[float, float, float, float] | None]] = [((here,), None)]
+        while chains:  # a line of sight enters a room at most once
+            rooms, wedge = chains.pop()
+            for there, ((x1, y1), (x2, y2)) in self._doors[rooms[-1]]:
+                if there in rooms:
+                    continue
+                narrowed = _narrow(wedge, (x1 - x, y1 - y, x2 - x, y2 - y))
+                if narrowed is None:
+                    continue
+                out.append((there, _half_planes(*narrowed)))
+                chains.append(((*rooms, there), narrowed))
+        return out
+
+
+def _distance_to_rects(xy: np.ndarray, rects: np.ndarray) -> float:
+    """Plan-view distance from a point to the nearest of (N, 4) rectangles (x0, y0, x1, y1); inf for none."""
+    dx = np.maximum(np.maximum(rects[:, 0] - xy[0], 0.0), xy[0] - rects[:, 2])
+    dy = np.maximum(np.maximum(rects[:, 1] - xy[1], 0.0), xy[1] - rects[:, 3])
+    return float(np.hypot(dx, dy).min()) if len(rects) else math.inf
+
+
+def _narrow(wedge: tuple[float, float, float, float] | None, ends: tuple[float, float, float, float]
+            ) -> tuple[float, float, float, float] | None:
+    """The wedge of sight through a doorway (its ends relative to the camera, ax, ay, bx, by) within `wedge`
+    (None: all round), as start and end directions counter-clockwise; None when nothing passes. The camera keeps
+    clear of every doorway, so a doorway spans less than a half turn."""
+    ax, ay, bx, by = ends
+    door = ends if ax * by - ay * bx > 0 else (bx, by, ax, ay)
+    if wedge is None:
+        return door
+    start = door[:2] if _ccw_of(wedge[:2], door[:2]) else wedge[:2]
+    end = door[2:] if _ccw_of(door[2:], wedge[2:]) else wedge[2:]
+    inside = all(_ccw_of(w[:2], v) and _ccw_of(v, w[2:]) for w in (wedge, door) for v in (start, end))
+    return (*start, *end) if inside and start[0] * end[1] - start[1] * end[0] > 0 else None
+
+
+def _ccw_of(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
+    """Is direction b at most a half turn counter-clockwise of a?"""
+    return a[0] * b[1] - a[1] * b[0] >= 0
+
+
+def _half_planes(sx: float, sy: float, ex: float, ey: float) -> tuple[float, ...]:
+    """Unit normals, pointing in, of the wedge's start edge, end edge and the line across its apex."""
+    ns, ne = math.hypot(sx, sy), math.hypot(ex, ey)
+    bx, by = sx / ns + ex / ne, sy / ns + ey / ne
+    nb = math.hypot(bx, by)
+    return (-sy / ns, sx / ns, ey / ne, -ex / ne, bx / nb, by / nb)
 
 
 class CulledView:
@@ -46,7 +150,9 @@ class CulledView:
     bytes for a fraction of the cost (about a third of an apartment's geoms are in view at a time).
     """
 
-    def __init__(self, model: mujoco.MjModel, camera: str, width: int, height: int) -> None:
+    def __init__(self, model: mujoco.MjModel, camera: str, width: int, height: int,
+                 portals: Portals | None = None) -> None:
+        self.portals = portals  # None: the frustum test alone
         self.camera = mujoco.MjvCamera()
         self.camera.type = mujoco.mjtCamera.mjCAMERA_FIXED.value
         self.camera.fixedcamid = model.camera(camera).id
@@ -56,14 +162,20 @@ class CulledView:
         self._half_fov = ((math.cos(half_x), math.sin(half_x)), (math.cos(half_y), math.sin(half_y)))
 
     def in_view(self, model: mujoco.MjModel, data: mujoco.MjData) -> np.ndarray:
-        """Per geom: may its bounding sphere reach into the camera's view frustum (conservative)."""
+        """Per geom: may its bounding sphere reach into the camera's view frustum, and past the walls
+        (conservative)."""
         cam = self.camera.fixedcamid
         local = (data.geom_xpos - data.cam_xpos[cam]) @ data.cam_xmat[cam].reshape(3, 3)
         ahead, radius = -local[:, 2], model.geom_rbound  # the camera looks along its -z axis
         (cos_x, sin_x), (cos_y, sin_y) = self._half_fov
-        return ((radius == 0) | (ahead + radius > 0)
-                & (np.abs(local[:, 0]) * cos_x - ahead * sin_x <= radius)
-                & (np.abs(local[:, 1]) * cos_y - ahead * sin_y <= radius))
+        in_view = ((radius == 0) | (ahead + radius > 0)
+                   & (np.abs(local[:, 0]) * cos_x - ahead * sin_x <= radius)
+                   & (np.abs(local[:, 1]) * cos_y - ahead * sin_y <= radius))
+        if self.portals is not None:
+            seen = self.portals.seen(data.cam_xpos[cam, :2], data.geom_xpos[in_view, :2], radius[in_view])
+            if seen is not None:
+                in_view[np.flatnonzero(in_view)[~seen]] = False
+        return in_view
 
     def update(self, model: mujoco.MjModel, data: mujoco.MjData, scene: mujoco.MjvScene,
                option: mujoco.MjvOption | None = None, in_view: np.ndarray | None = None) -> np.ndarray:

@@ -13,7 +13,16 @@ from sim.layout import Layout
 from sim.metrics import MIN_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS, PARKED_Z, PERSON_SLOTS, CameraPreset, build_mjcf
 from sim.records import Pose, VisibleInstance, wrap
-from sim.visibility import CulledView, LabelPass, RayGrid, StandInPass, VisibilityConfig, add_stand_ins, id_labels
+from sim.visibility import (
+    CulledView,
+    LabelPass,
+    Portals,
+    RayGrid,
+    StandInPass,
+    VisibilityConfig,
+    add_stand_ins,
+    id_labels,
+)
 
 MIN_VISIBLE_FRACTION = MIN_VIEW_FRACTION  # one threshold for "visible" everywhere: about 100 px at 224x224
 RAY_CUTOFF = 50.0  # metres, the far clipping plane: rays see what the camera sees
@@ -53,7 +62,7 @@ class World:
         self._gl: mujoco.GLContext | None = None
         self._mjr: mujoco.MjrContext | None = None
         self._scene = mujoco.MjvScene(self.model, maxgeom=10000)
-        self._view = CulledView(self.model, "head", width, height)
+        self._view = CulledView(self.model, "head", width, height, Portals(layout))
         self._rect = mujoco.MjrRect(0, 0, width, height)
         self._robot_mocap = self.model.body_mocapid[self.model.body("robot").id]
         self._person_mocap = [self.model.body_mocapid[self.model.body(f"person/{k}").id]

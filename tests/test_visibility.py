@@ -10,7 +10,7 @@ import pytest
 from navdata.execution.units import rollout_config
 from navdata.recipe import RecipeError, load_yaml, parse_recipe, recipe_to_dict
 from sim.records import Pose
-from sim.rollout import RolloutConfig, Scene, make_specs, plan_goal_poses
+from sim.rollout import RolloutConfig, Scene, make_specs, place_people, plan_goal_poses, run_expert, stage_people
 from sim.visibility import VisibilityConfig
 from sim.visibility_check import measure_agreement
 from sim.world import World
@@ -142,3 +142,32 @@ def test_merged_stand_in_labels_what_the_segmentation_pass_labels(scene_and_pose
         wall = Pose(room.x0 + 0.3, room.center[1], math.pi)  # facing the room's west wall from 0.3 m
         _, _, labels = world.render(wall)
         assert np.array_equal(labels, world.label_image(seg))
+
+
+def test_walls_cull_a_third_of_the_frustum_and_no_visible_pixel():
+    """Portal culling (`sim.visibility.Portals`) leaves out the geoms behind walls: over every task's expert
+    steps, people walking through doorways and exploring searches included, the frames and both kinds of label
+    image are the bytes the frustum test alone draws, with about a third fewer geoms handed to the renderer."""
+    cfg = RolloutConfig(width=96, height=96, explore_share=0.5)
+    scene = Scene.build(3, rollout=cfg)
+    world, portals = scene.world, scene.world._view.portals
+    drawn = {True: 0, False: 0}
+    try:
+        specs = [spec for task in ("objectnav", "track") for spec in make_specs(scene, task, 2, 0, cfg)]
+        steps = [(step.pose, spec, k) for spec in specs for k, step in enumerate(run_expert(scene, spec, cfg).steps)]
+        for pose, spec, k in steps[::4]:
+            stage_people(world, spec)
+            place_people(world, spec, k)
+            images = []
+            for culled in (True, False):
+                world._view.portals = portals if culled else None
+                rgb, _, merged = world.render(pose)
+                drawn[culled] += int((world._in_view & world._rgb_geoms).sum())
+                images.append((rgb, merged, world.label_image(FULL)))
+            for culled, reference in zip(*images, strict=True):
+                assert np.array_equal(culled, reference)
+    finally:
+        world._view.portals = portals
+        scene.close()
+    assert len(steps) // 4 >= 60
+    assert drawn[True] < 0.8 * drawn[False], drawn
