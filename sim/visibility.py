@@ -57,9 +57,11 @@ class Portals:
         self.layout = layout
         self._room_index = {room.room_id: k for k, room in enumerate(layout.rooms)}
         self._rects = np.array([(r.rect.x0, r.rect.y0, r.rect.x1, r.rect.y1) for r in layout.rooms]).reshape(-1, 4)
-        # near a wall the near plane may reach past it; in a doorway the opening is seen from its own line
-        self._blockers = np.array([(r.x0, r.y0, r.x1, r.y1) for r in [*layout.walls, *(d.rect for d in layout.doors)]]
-                                  ).reshape(-1, 4)
+        # near a wall the near plane may reach past it; in a doorway the opening is seen from its own line: the
+        # walls and doorways a camera in each room may come that near
+        blockers = [*layout.walls, *(d.rect for d in layout.doors)]
+        self._blockers = [[(b.x0, b.y0, b.x1, b.y1) for b in blockers if b.overlaps(room.rect, WALL_CLEARANCE)]
+                          for room in layout.rooms]
         self._doors: dict[int, list[tuple[int, tuple[tuple[float, float], tuple[float, float]]]]] = {
             k: [] for k in range(len(layout.rooms))}
         for door in layout.doors:  # the opening along the wall's centre line, widened by the margin
@@ -74,9 +76,12 @@ class Portals:
         the camera is in no room or near a wall or doorway, where the plan-view argument does not hold."""
         x, y = float(camera_xy[0]), float(camera_xy[1])
         room = self.layout.room_at(x, y)
-        if room is None or _distance_to_rects(camera_xy, self._blockers) < WALL_CLEARANCE:
+        if room is None:
             return None
         here = self._room_index[room.room_id]
+        if any(math.hypot(max(x0 - x, 0.0, x - x1), max(y0 - y, 0.0, y - y1)) < WALL_CLEARANCE
+               for x0, y0, x1, y1 in self._blockers[here]):
+            return None
         wedges = self._wedges(here, x, y)
         r = radii[:, None]
         in_room = ((centers[:, :1] >= self._rects[:, 0] - r) & (centers[:, :1] <= self._rects[:, 2] + r)
@@ -106,13 +111,6 @@ class Portals:
                 out.append((there, _half_planes(*narrowed)))
                 chains.append(((*rooms, there), narrowed))
         return out
-
-
-def _distance_to_rects(xy: np.ndarray, rects: np.ndarray) -> float:
-    """Plan-view distance from a point to the nearest of (N, 4) rectangles (x0, y0, x1, y1); inf for none."""
-    dx = np.maximum(np.maximum(rects[:, 0] - xy[0], 0.0), xy[0] - rects[:, 2])
-    dy = np.maximum(np.maximum(rects[:, 1] - xy[1], 0.0), xy[1] - rects[:, 3])
-    return float(np.hypot(dx, dy).min()) if len(rects) else math.inf
 
 
 def _narrow(wedge: tuple[float, float, float, float] | None, ends: tuple[float, float, float, float]
