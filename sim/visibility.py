@@ -56,7 +56,8 @@ class Portals:
     def __init__(self, layout: Layout) -> None:
         self.layout = layout
         self._room_index = {room.room_id: k for k, room in enumerate(layout.rooms)}
-        self._rects = np.array([(r.rect.x0, r.rect.y0, r.rect.x1, r.rect.y1) for r in layout.rooms]).reshape(-1, 4)
+        self._rect_planes = [[(1.0, 0.0, r.rect.x0), (-1.0, 0.0, -r.rect.x1), (0.0, 1.0, r.rect.y0),
+                              (0.0, -1.0, -r.rect.y1)] for r in layout.rooms]
         # near a wall the near plane may reach past it; in a doorway the opening is seen from its own line: the
         # walls and doorways a camera in each room may come that near
         blockers = [*layout.walls, *(d.rect for d in layout.doors)]
@@ -82,19 +83,17 @@ class Portals:
         if any(math.hypot(max(x0 - x, 0.0, x - x1), max(y0 - y, 0.0, y - y1)) < WALL_CLEARANCE
                for x0, y0, x1, y1 in self._blockers[here]):
             return None
-        wedges = self._wedges(here, x, y)
-        r = radii[:, None]
-        in_room = ((centers[:, :1] >= self._rects[:, 0] - r) & (centers[:, :1] <= self._rects[:, 2] + r)
-                   & (centers[:, 1:] >= self._rects[:, 1] - r) & (centers[:, 1:] <= self._rects[:, 3] + r))
-        seen = in_room[:, here]
-        if not wedges:
-            return seen
-        rooms, normals = zip(*wedges, strict=True)
-        # each wedge as three half-planes grown by the radius: left of its start, right of its end, ahead of the
-        # apex along its bisector (the last keeps a narrow wedge's grown half-planes from meeting behind the camera)
-        reach = (centers - camera_xy) @ np.array(normals).reshape(-1, 2).T >= -r
-        through = reach.reshape(len(centers), len(rooms), 3).all(axis=2) & in_room[:, list(rooms)]
-        return seen | through.any(axis=1)
+        # every region a geom may be seen in, as seven half-planes (normal x, normal y, offset: n . p >= offset):
+        # the camera's room (its rectangle, and three that always hold), then each room seen through doorways (its
+        # rectangle, the wedge's start and end edges, and the line across the wedge's apex along its bisector,
+        # which keeps a narrow wedge's grown half-planes from meeting behind the camera)
+        planes = [*self._rect_planes[here], *_ALWAYS]
+        for there, normals in self._wedges(here, x, y):
+            planes += self._rect_planes[there]
+            planes += [(nx, ny, nx * x + ny * y) for nx, ny in zip(normals[::2], normals[1::2], strict=True)]
+        planes = np.array(planes)
+        reach = centers @ planes[:, :2].T - planes[:, 2] >= -radii[:, None]  # each circle grown by its radius
+        return reach.reshape(len(centers), len(planes) // 7, 7).all(axis=2).any(axis=1)
 
     def _wedges(self, here: int, x: float, y: float) -> list[tuple[int, tuple[float, ...]]]:
         """(room, unit normals of its wedge's three half-planes) for every chain of doorways from room `here`."""
@@ -111,6 +110,9 @@ class Portals:
                 out.append((there, _half_planes(*narrowed)))
                 chains.append(((*rooms, there), narrowed))
         return out
+
+
+_ALWAYS = [(0.0, 0.0, -math.inf)] * 3  # half-planes every point lies in: the camera's room has four, not seven
 
 
 def _narrow(wedge: tuple[float, float, float, float] | None, ends: tuple[float, float, float, float]
@@ -142,10 +144,12 @@ def _half_planes(sx: float, sy: float, ex: float, ey: float) -> tuple[float, ...
 
 
 class CulledView:
-    """A fixed camera whose scene updates hand MuJoCo only the geoms whose bounding sphere meets its view frustum.
+    """A fixed camera whose scene updates hand MuJoCo only the geoms whose bounding sphere meets its view frustum
+    and, given `portals`, that the walls may not hide.
 
-    llvmpipe's cost is per geom drawn, and a geom outside the frustum adds no pixel, so the frames are the same
-    bytes for a fraction of the cost (about a third of an apartment's geoms are in view at a time).
+    llvmpipe's cost is per geom drawn, and a geom outside the frustum or behind a wall adds no pixel, so the frames
+    are the same bytes for a fraction of the cost (about a third of an apartment's geoms are in the frustum at a
+    time, and about two thirds of those are not behind walls).
     """
 
     def __init__(self, model: mujoco.MjModel, camera: str, width: int, height: int,
