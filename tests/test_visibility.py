@@ -9,6 +9,7 @@ import pytest
 
 from navdata.execution.units import rollout_config
 from navdata.recipe import RecipeError, load_yaml, parse_recipe, recipe_to_dict
+from sim.layout import SceneConfig
 from sim.records import Pose
 from sim.rollout import RolloutConfig, Scene, make_specs, place_people, plan_goal_poses, run_expert, stage_people
 from sim.visibility import VisibilityConfig
@@ -144,30 +145,49 @@ def test_merged_stand_in_labels_what_the_segmentation_pass_labels(scene_and_pose
         assert np.array_equal(labels, world.label_image(seg))
 
 
+def _same_with_and_without_walls_culling(world: World, pose: Pose, drawn: dict[bool, int]) -> None:
+    """Render `pose` with the walls' culling and with the frustum test alone: the same frame and label images."""
+    portals, images = world._view.portals, []
+    try:
+        for culled in (True, False):
+            world._view.portals = portals if culled else None
+            rgb, _, merged = world.render(pose)
+            drawn[culled] += int((world._in_view & world._rgb_geoms).sum())
+            images.append((rgb, merged, world.label_image(FULL)))
+    finally:
+        world._view.portals = portals
+    for culled, reference in zip(*images, strict=True):
+        assert np.array_equal(culled, reference)
+
+
 def test_walls_cull_a_third_of_the_frustum_and_no_visible_pixel():
     """Portal culling (`sim.visibility.Portals`) leaves out the geoms behind walls: over every task's expert
-    steps, people walking through doorways and exploring searches included, the frames and both kinds of label
-    image are the bytes the frustum test alone draws, with about a third fewer geoms handed to the renderer."""
+    steps, people walking through doorways and exploring searches included, and from random reachable poses in
+    apartments of up to 12 rooms with people anywhere, the frames and both kinds of label image are the bytes the
+    frustum test alone draws, with about a third fewer geoms handed to the renderer."""
     cfg = RolloutConfig(width=96, height=96, explore_share=0.5)
-    scene = Scene.build(3, rollout=cfg)
-    world, portals = scene.world, scene.world._view.portals
     drawn = {True: 0, False: 0}
+    scene = Scene.build(3, rollout=cfg)
     try:
         specs = [spec for task in ("objectnav", "track") for spec in make_specs(scene, task, 2, 0, cfg)]
         steps = [(step.pose, spec, k) for spec in specs for k, step in enumerate(run_expert(scene, spec, cfg).steps)]
         for pose, spec, k in steps[::4]:
-            stage_people(world, spec)
-            place_people(world, spec, k)
-            images = []
-            for culled in (True, False):
-                world._view.portals = portals if culled else None
-                rgb, _, merged = world.render(pose)
-                drawn[culled] += int((world._in_view & world._rgb_geoms).sum())
-                images.append((rgb, merged, world.label_image(FULL)))
-            for culled, reference in zip(*images, strict=True):
-                assert np.array_equal(culled, reference)
+            stage_people(scene.world, spec)
+            place_people(scene.world, spec, k)
+            _same_with_and_without_walls_culling(scene.world, pose, drawn)
     finally:
-        world._view.portals = portals
         scene.close()
     assert len(steps) // 4 >= 60
+    rng = np.random.default_rng(0)
+    for seed, rooms in ((4, SceneConfig(8, 12, room_max_size=4.0)), (5, SceneConfig(1, 3))):
+        scene = Scene.build(seed, rooms, RolloutConfig(camera="go2", width=96, height=72))
+        try:
+            cells = np.argwhere(scene.reachable)
+            for _ in range(20):
+                (r, c), (pr, pc) = cells[rng.integers(len(cells), size=2)]
+                scene.world.set_person(1, *scene.grid.point(int(pr), int(pc)), float(rng.uniform(-math.pi, math.pi)))
+                pose = Pose(*scene.grid.point(int(r), int(c)), float(rng.uniform(-math.pi, math.pi)))
+                _same_with_and_without_walls_culling(scene.world, pose, drawn)
+        finally:
+            scene.close()
     assert drawn[True] < 0.8 * drawn[False], drawn
