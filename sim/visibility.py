@@ -40,7 +40,9 @@ LABEL_DTYPE = np.int16  # label images: -1 (nothing labelled) or an index into W
 
 
 PORTAL_MARGIN = 0.02  # metres each door's opening is widened by: float rounding never culls a visible geom
-WALL_CLEARANCE = 0.1  # metres: a camera nearer a wall or a doorway than this (the near plane is 0.02 m) culls nothing
+# metres: a camera nearer a wall or a doorway than this culls nothing by walls. Its near plane (0.02 m) reaches
+# 0.02 / cos(hfov / 2) across the floor plan, under 0.1 m for any horizontal field of view below about 157 degrees
+WALL_CLEARANCE = 0.1
 
 
 class Portals:
@@ -174,9 +176,10 @@ class CulledView:
                    & (np.abs(local[:, 0]) * cos_x - ahead * sin_x <= radius)
                    & (np.abs(local[:, 1]) * cos_y - ahead * sin_y <= radius))
         if self.portals is not None:
-            seen = self.portals.seen(data.cam_xpos[cam, :2], data.geom_xpos[in_view, :2], radius[in_view])
+            bounded = np.flatnonzero(in_view & (radius > 0))  # an unbounded geom (a plane) is never behind a wall
+            seen = self.portals.seen(data.cam_xpos[cam, :2], data.geom_xpos[bounded, :2], radius[bounded])
             if seen is not None:
-                in_view[np.flatnonzero(in_view)[~seen]] = False
+                in_view[bounded[~seen]] = False
         return in_view
 
     def update(self, model: mujoco.MjModel, data: mujoco.MjData, scene: mujoco.MjvScene,

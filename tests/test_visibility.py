@@ -191,3 +191,28 @@ def test_walls_cull_a_third_of_the_frustum_and_no_visible_pixel():
         finally:
             scene.close()
     assert drawn[True] < 0.8 * drawn[False], drawn
+
+
+def test_walls_never_cull_an_unbounded_geom(scene_and_poses):
+    """A geom without a bounding radius (a plane, a height field) has no circle for the walls to hide: the walls'
+    culling keeps it wherever the frustum test keeps it, as it culls the same geom with its radius."""
+    scene, poses = scene_and_poses
+    world = scene.world
+    world.render(poses[0])
+    culled = np.flatnonzero(world._view.in_view(world.model, world.data) != _frustum_only(world))
+    assert len(culled) > 0
+    radius = world.model.geom_rbound.copy()
+    try:
+        world.model.geom_rbound[culled] = 0
+        assert world._view.in_view(world.model, world.data)[culled].all()
+    finally:
+        world.model.geom_rbound[:] = radius
+
+
+def _frustum_only(world: World) -> np.ndarray:
+    portals = world._view.portals
+    try:
+        world._view.portals = None
+        return world._view.in_view(world.model, world.data)
+    finally:
+        world._view.portals = portals
