@@ -43,6 +43,7 @@ PORTAL_MARGIN = 0.02  # metres each door's opening is widened by: float rounding
 # metres: a camera nearer a wall or a doorway than this culls nothing by walls. Its near plane (0.02 m) reaches
 # 0.02 / cos(hfov / 2) across the floor plan, under 0.1 m for any horizontal field of view below about 157 degrees
 WALL_CLEARANCE = 0.1
+_ALWAYS = [(0.0, 0.0, -math.inf)] * 3  # half-planes every point lies in: the camera's room has four, not seven
 
 
 class Portals:
@@ -92,12 +93,12 @@ class Portals:
         planes = [*self._rect_planes[here], *_ALWAYS]
         for there, normals in self._wedges(here, x, y):
             planes += self._rect_planes[there]
-            planes += [(nx, ny, nx * x + ny * y) for nx, ny in zip(normals[::2], normals[1::2], strict=True)]
+            planes += [(nx, ny, nx * x + ny * y) for nx, ny in normals]
         planes = np.array(planes)
         reach = centers @ planes[:, :2].T - planes[:, 2] >= -radii[:, None]  # each circle grown by its radius
         return reach.reshape(len(centers), len(planes) // 7, 7).all(axis=2).any(axis=1)
 
-    def _wedges(self, here: int, x: float, y: float) -> list[tuple[int, tuple[float, ...]]]:
+    def _wedges(self, here: int, x: float, y: float) -> list[tuple[int, list[tuple[float, float]]]]:
         """(room, unit normals of its wedge's three half-planes) for every chain of doorways from room `here`."""
         out = []
         chains: list[tuple[tuple[int, ...], tuple[float, float, float, float] | None]] = [((here,), None)]
@@ -112,9 +113,6 @@ class Portals:
                 out.append((there, _half_planes(*narrowed)))
                 chains.append(((*rooms, there), narrowed))
         return out
-
-
-_ALWAYS = [(0.0, 0.0, -math.inf)] * 3  # half-planes every point lies in: the camera's room has four, not seven
 
 
 def _narrow(wedge: tuple[float, float, float, float] | None, ends: tuple[float, float, float, float]
@@ -137,12 +135,12 @@ def _ccw_of(a: tuple[float, ...], b: tuple[float, ...]) -> bool:
     return a[0] * b[1] - a[1] * b[0] >= 0
 
 
-def _half_planes(sx: float, sy: float, ex: float, ey: float) -> tuple[float, ...]:
+def _half_planes(sx: float, sy: float, ex: float, ey: float) -> list[tuple[float, float]]:
     """Unit normals, pointing in, of the wedge's start edge, end edge and the line across its apex."""
     ns, ne = math.hypot(sx, sy), math.hypot(ex, ey)
     bx, by = sx / ns + ex / ne, sy / ns + ey / ne
     nb = math.hypot(bx, by)
-    return (-sy / ns, sx / ns, ey / ne, -ex / ne, bx / nb, by / nb)
+    return [(-sy / ns, sx / ns), (ey / ne, -ex / ne), (bx / nb, by / nb)]
 
 
 class CulledView:

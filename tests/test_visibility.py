@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import math
+from collections.abc import Iterator
 
 import numpy as np
 import pytest
@@ -145,17 +147,25 @@ def test_merged_stand_in_labels_what_the_segmentation_pass_labels(scene_and_pose
         assert np.array_equal(labels, world.label_image(seg))
 
 
+@contextlib.contextmanager
+def _frustum_test_alone(world: World) -> Iterator[None]:
+    """`world` without the walls' culling (the reference it must match) while the block runs."""
+    portals = world._view.portals
+    world._view.portals = None
+    try:
+        yield
+    finally:
+        world._view.portals = portals
+
+
 def _same_with_and_without_walls_culling(world: World, pose: Pose, drawn: dict[bool, int]) -> None:
     """Render `pose` with the walls' culling and with the frustum test alone: the same frame and label images."""
-    portals, images = world._view.portals, []
-    try:
-        for culled in (True, False):
-            world._view.portals = portals if culled else None
+    images = []
+    for culled in (True, False):
+        with contextlib.nullcontext() if culled else _frustum_test_alone(world):
             rgb, _, merged = world.render(pose)
             drawn[culled] += int((world._in_view & world._rgb_geoms).sum())
             images.append((rgb, merged, world.label_image(FULL)))
-    finally:
-        world._view.portals = portals
     for culled, reference in zip(*images, strict=True):
         assert np.array_equal(culled, reference)
 
@@ -199,7 +209,9 @@ def test_walls_never_cull_an_unbounded_geom(scene_and_poses):
     scene, poses = scene_and_poses
     world = scene.world
     world.render(poses[0])
-    culled = np.flatnonzero(world._view.in_view(world.model, world.data) != _frustum_only(world))
+    with _frustum_test_alone(world):
+        frustum = world._view.in_view(world.model, world.data)
+    culled = np.flatnonzero(world._view.in_view(world.model, world.data) != frustum)
     assert len(culled) > 0
     radius = world.model.geom_rbound.copy()
     try:
@@ -207,12 +219,3 @@ def test_walls_never_cull_an_unbounded_geom(scene_and_poses):
         assert world._view.in_view(world.model, world.data)[culled].all()
     finally:
         world.model.geom_rbound[:] = radius
-
-
-def _frustum_only(world: World) -> np.ndarray:
-    portals = world._view.portals
-    try:
-        world._view.portals = None
-        return world._view.in_view(world.model, world.data)
-    finally:
-        world._view.portals = portals
