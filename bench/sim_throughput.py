@@ -3,7 +3,7 @@
 1. Raw render rates at --resolution on one built apartment, the camera moving along expert poses (the poses the
    rollouts visit, so the frames have the same content as a dataset's): RGB only (measured before the rollouts
    and again after them, pooled); RGB + the cheap visibility pass the rollouts use (`sim.visibility`, default
-   `merged` at 160 px); RGB + full-resolution segmentation.
+   `merged` at 144 px); RGB + full-resolution segmentation.
 2. Expert-rollout steps/s: `sim.rollout.rollout_episodes` for --episodes episodes of every task (16: a unit of the
    full recipe), timed end to end (scene build, episode specs, planning, rendering, visibility, facts); the four
    calls share one scene build, as a build's units of one apartment do in one worker.
@@ -13,7 +13,7 @@ table, then as its last line a JSON object with the rates and rollout / raw RGB 
 rollout does beyond its RGB frame costs under about half a frame), plus machine info.
 
     python bench/sim_throughput.py [--frames 400] [--episodes 16] [--resolution 224] [--seed 0]
-                                   [--explore-share 0] [--visibility merged:160]
+                                   [--explore-share 0] [--visibility merged:144]
 """
 
 from __future__ import annotations
@@ -58,7 +58,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--camera", default="habitat", help="camera preset (default habitat)")
     p.add_argument("--explore-share", type=float, default=0.0, help="goal episodes the exploring expert drives")
     p.add_argument("--visibility", default=None, metavar="METHOD[:RESOLUTION]",
-                   help="visibility setting of the rollouts (default: the simulator's, merged:160)")
+                   help="visibility setting of the rollouts (default: the simulator's, merged:144)")
     args = p.parse_args(argv)
     if args.seed < 0:
         p.error(f"--seed must be >= 0, got {args.seed}")

@@ -18,7 +18,7 @@ class VisibilityConfig:
     """How visibility facts are measured. Bad values raise ValueError naming the field."""
 
     method: str = "merged"
-    resolution: int | None = 160  # samples along the frame's longer side; None: the frame's own pixels
+    resolution: int | None = 144  # samples along the frame's longer side; None: the frame's own pixels
 
     def __post_init__(self) -> None:
         if self.method not in VISIBILITY_METHODS:

@@ -16,10 +16,11 @@ through the frame's pixel centres, whose label shares stand for the instances' p
 - `rays`: `mj_multiRay` from the camera through a `resolution`-wide grid of pixel centres, no GL at all.
 
 `bench/visibility_agreement.py` measures them against full-resolution segmentation and prices them. Chosen by
-that measurement (5,200 frames of every task in 7 apartments at 224 px, half the goal episodes exploring, 1 %
-threshold): `merged` at 160 px agrees on 98.7 % of the (frame, instance) pairs above the threshold in either and on
-99.9 % of goal-visible flags (144 px: 98.6 %, 128 px: 98.1 %, 112 px and 96 px: 97.9 %, below the 98 % bar).
-Rays cost about 2 us each: a 32x32 grid costs more than the 160 px pass and agrees on only 93 %.
+that measurement (10,449 frames of every task in 15 apartments at 224 px, half the goal episodes exploring, 1 %
+threshold): `merged` at 144 px agrees on 98.5 % of the (frame, instance) pairs above the threshold in either and on
+99.7 % of goal-visible flags, as 160 px does (98.6 %, 99.8 %), for about 0.08-0.15 ms less a frame (136 px: 98.5 %;
+earlier, on 7 apartments: 128 px 98.1 %, 112 px and 96 px 97.9 %, below the 98 % bar). Rays cost about 2 us each:
+a 32x32 grid costs more than the 144 px pass and agrees on only 93 %.
 """
 
 from __future__ import annotations
