@@ -69,10 +69,11 @@ class ProbeWorld(World):
                ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         rgb, depth_img, labels = super().render(pose, depth, segmentation)
         if labels is not None:
-            measured = []
-            for i, candidate in enumerate(self.candidates):
+            measured: list[np.ndarray] = [np.empty(0)] * len(self.candidates)
+            shift = len(self.frames) % max(1, len(self.candidates))  # a rotating order: none always runs first
+            for i in [*range(shift, len(self.candidates)), *range(shift)]:
                 started = time.process_time()
-                measured.append(self.label_image(candidate))
+                measured[i] = self.label_image(self.candidates[i])
                 self.seconds[i] += time.process_time() - started
             self.frames.append((labels, measured))
         return rgb, depth_img, labels
