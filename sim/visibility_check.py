@@ -69,13 +69,13 @@ class ProbeWorld(World):
                ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         rgb, depth_img, labels = super().render(pose, depth, segmentation)
         if labels is not None:
-            measured: list[np.ndarray] = [np.empty(0)] * len(self.candidates)
-            shift = len(self.frames) % max(1, len(self.candidates))  # a rotating order: none always runs first
-            for i in [*range(shift, len(self.candidates)), *range(shift)]:
+            n = len(self.candidates)
+            measured: dict[int, np.ndarray] = {}
+            for i in (k % n for k in range(len(self.frames), len(self.frames) + n)):  # rotating: none always first
                 started = time.process_time()
                 measured[i] = self.label_image(self.candidates[i])
                 self.seconds[i] += time.process_time() - started
-            self.frames.append((labels, measured))
+            self.frames.append((labels, [measured[i] for i in range(n)]))
         return rgb, depth_img, labels
 
     def sense(self, pose: Pose, depth: bool = False) -> tuple[np.ndarray, np.ndarray | None, dict[int, float]]:

@@ -15,7 +15,7 @@ from sim.layout import SceneConfig
 from sim.records import Pose
 from sim.rollout import RolloutConfig, Scene, make_specs, place_people, plan_goal_poses, run_expert, stage_people
 from sim.visibility import VisibilityConfig
-from sim.visibility_check import measure_agreement
+from sim.visibility_check import ProbeWorld, measure_agreement
 from sim.world import World
 
 FULL = VisibilityConfig("segmentation", None)
@@ -28,6 +28,21 @@ def test_default_visibility_agrees_with_full_resolution_segmentation():
     assert default.frames >= 200
     assert default.pair_rate >= 0.98 and default.goal_rate >= 0.99, default.as_dict()
     assert too_coarse.pair_rate < 0.98  # the measure can tell a setting that loses the facts
+
+
+def test_probe_world_times_its_candidates_in_a_rotating_order(scene_and_poses):
+    """No candidate always runs right after the reference pass (its timing would carry that pass's caches);
+    each frame still lists the candidates' label images in the order given."""
+    scene, poses = scene_and_poses
+    candidates = [VisibilityConfig("merged", 48), VisibilityConfig("segmentation", 32), VisibilityConfig("rays", 16)]
+    with ProbeWorld(scene.layout, RolloutConfig(width=96, height=96), candidates) as probe:
+        calls: list[VisibilityConfig] = []
+        measure = probe.label_image
+        probe.label_image = lambda visibility=None: calls.append(visibility) or measure(visibility)
+        for pose in poses[:3]:
+            probe.render(pose)
+        assert calls == [*candidates, *candidates[1:], candidates[0], candidates[2], *candidates[:2]]
+        assert [[m.shape for m in measured] for _, measured in probe.frames] == [[(48, 48), (32, 32), (16, 16)]] * 3
 
 
 @pytest.fixture(scope="module")
