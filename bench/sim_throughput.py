@@ -3,7 +3,8 @@
 1. Raw render rates at --resolution on one built apartment, the camera moving along expert poses (the poses the
    rollouts visit, so the frames have the same content as a dataset's): RGB only (measured before the rollouts
    and again after them, pooled); RGB + the cheap visibility pass the rollouts use (`sim.visibility`, default
-   `merged` at 144 px); RGB + full-resolution segmentation.
+   `occlusion`), reduced to pixel fractions as a rollout's `World.sense` does; RGB + full-resolution
+   segmentation, the same way.
 2. Expert-rollout steps/s: `sim.rollout.rollout_episodes` for --episodes episodes of every task (16: a unit of the
    full recipe), timed end to end (scene build, episode specs, planning, rendering, visibility, facts); the four
    calls share one scene build, as a build's units of one apartment do in one worker.
@@ -13,7 +14,7 @@ table, then as its last line a JSON object with the rates and rollout / raw RGB 
 rollout does beyond its RGB frame costs under about half a frame), plus machine info.
 
     python bench/sim_throughput.py [--frames 400] [--episodes 16] [--resolution 224] [--seed 0]
-                                   [--explore-share 0] [--visibility merged:144]
+                                   [--explore-share 0] [--visibility occlusion]
 """
 
 from __future__ import annotations
@@ -58,7 +59,7 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p.add_argument("--camera", default="habitat", help="camera preset (default habitat)")
     p.add_argument("--explore-share", type=float, default=0.0, help="goal episodes the exploring expert drives")
     p.add_argument("--visibility", default=None, metavar="METHOD[:RESOLUTION]",
-                   help="visibility setting of the rollouts (default: the simulator's, merged:144)")
+                   help="visibility setting of the rollouts (default: the simulator's, occlusion)")
     args = p.parse_args(argv)
     if args.seed < 0:
         p.error(f"--seed must be >= 0, got {args.seed}")
@@ -85,15 +86,17 @@ def camera_poses(scene: Scene, cfg: RolloutConfig, seed: int, want: int) -> list
     return poses
 
 
-def render_fps(scene: Scene, poses: list[Pose], frames: int, segmentation: bool,
+def render_fps(scene: Scene, poses: list[Pose], frames: int, visibility: bool,
                world: World | None = None) -> tuple[float, float, float]:
-    """(frames/s, wall seconds, CPU seconds) of `frames` renders cycling through `poses`, after a warm-up."""
+    """(frames/s, wall seconds, CPU seconds) of `frames` renders cycling through `poses`, after a warm-up; with
+    `visibility`, each frame's pixel fractions too, as a rollout senses them."""
     world = world or scene.world
+    frame = world.sense if visibility else lambda pose: world.render(pose, segmentation=False)
     for pose in poses[:10]:  # the GL context and first uploads are made here, outside the timing
-        world.render(pose, segmentation=segmentation)
+        frame(pose)
     start, cpu = time.perf_counter(), time.process_time()
     for k in range(frames):
-        world.render(poses[k % len(poses)], depth=False, segmentation=segmentation)
+        frame(poses[k % len(poses)])
     seconds = time.perf_counter() - start
     return frames / seconds, seconds, time.process_time() - cpu
 
@@ -142,8 +145,8 @@ def main(argv: list[str] | None = None) -> dict:
     full = World(scene.layout, cfg.camera, cfg.width, cfg.height, FULL_SEGMENTATION)
     try:
         poses = camera_poses(scene, cfg, args.seed, want=200)
-        renders = {"rgb_fps": render_fps(scene, poses, args.frames, segmentation=False),
-                   "rgb_visibility_fps": render_fps(scene, poses, args.frames, segmentation=True),
+        renders = {"rgb_fps": render_fps(scene, poses, args.frames, visibility=False),
+                   "rgb_visibility_fps": render_fps(scene, poses, args.frames, visibility=True),
                    "rgb_full_segmentation_fps": render_fps(scene, poses, args.frames, True, full)}
     finally:
         full.close()
@@ -153,7 +156,7 @@ def main(argv: list[str] | None = None) -> dict:
     # shared VM) then moves both sides of rollout / raw RGB alike, and the two halves show the drift
     scene = Scene.build(args.seed, rollout=cfg)
     try:
-        again = render_fps(scene, camera_poses(scene, cfg, args.seed, want=200), args.frames, segmentation=False)
+        again = render_fps(scene, camera_poses(scene, cfg, args.seed, want=200), args.frames, visibility=False)
     finally:
         scene.close()
     first = renders["rgb_fps"]

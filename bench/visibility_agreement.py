@@ -7,7 +7,7 @@ share of frames whose goal-visible flag agrees (target >= 0.99), and each candid
 beside the RGB frame's own.
 
     python bench/visibility_agreement.py [--scenes 3] [--first-scene 0] [--episodes 4] [--resolution 224]
-                                         [--explore-share 0.5] [--candidates segmentation:64 rays:32 ...]
+                                         [--explore-share 0.5] [--candidates occlusion merged:144 ...]
 """
 
 from __future__ import annotations
@@ -28,8 +28,7 @@ from sim.visibility import VisibilityConfig  # noqa: E402
 from sim.visibility_check import measure_agreement  # noqa: E402
 
 TARGETS = {"pair_agreement": 0.98, "goal_agreement": 0.99}
-DEFAULT_CANDIDATES = ("segmentation:64", "segmentation:96", "segmentation:128", "segmentation:160", "rays:32",
-                      "rays:64")
+DEFAULT_CANDIDATES = ("occlusion", "merged:144", "merged:128", "segmentation:128", "rays:32")
 
 
 def candidate(text: str) -> VisibilityConfig:

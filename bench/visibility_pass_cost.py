@@ -7,7 +7,7 @@ time as a rollout renders it (its RGB frame, then the setting's label pass over 
 with the caches the RGB pass left), the settings in rotating order; only the label passes are timed. Prints each
 setting's CPU microseconds per pass and its difference from the first, then a JSON line.
 
-    python bench/visibility_pass_cost.py [--settings merged:160 merged:144] [--scenes 2] [--first-scene 1]
+    python bench/visibility_pass_cost.py [--settings merged:144 occlusion] [--scenes 2] [--first-scene 1]
                                          [--episodes 2] [--explore-share 0.5]
 """
 
@@ -32,8 +32,8 @@ from sim.rollout import RolloutConfig, Scene, make_specs, place_people, run_expe
 def main(argv: list[str] | None = None) -> dict:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
-    p.add_argument("--settings", type=candidate, nargs="+", default=[candidate("merged:160"), candidate("merged:144")],
-                   help="visibility settings to compare, METHOD[:RESOLUTION] (default merged:160 merged:144)")
+    p.add_argument("--settings", type=candidate, nargs="+", default=[candidate("merged:144"), candidate("occlusion")],
+                   help="visibility settings to compare, METHOD[:RESOLUTION] (default merged:144 occlusion)")
     p.add_argument("--scenes", type=int, default=2, help="apartments (default 2)")
     p.add_argument("--first-scene", type=int, default=1, help="seed of the first apartment (default 1)")
     p.add_argument("--episodes", type=int, default=2, help="expert episodes per task and apartment (default 2)")
@@ -53,14 +53,14 @@ def main(argv: list[str] | None = None) -> dict:
             steps = [(spec, k, s.pose) for spec in specs for k, s in enumerate(run_expert(scene, spec, cfg).steps)]
             for setting in settings:  # each setting's pass is made before the timing
                 world.render(steps[0][2], segmentation=False)
-                world.label_image(setting)
+                world.fractions(setting)
             for n, (spec, k, pose) in enumerate(steps):
                 stage_people(world, spec)
                 place_people(world, spec, k)
                 for setting in settings[n % len(settings):] + settings[:n % len(settings)]:
                     world.render(pose, segmentation=False)
                     start = time.process_time()
-                    world.label_image(setting)
+                    world.fractions(setting)
                     cpu[setting] += time.process_time() - start
             frames += len(steps)
         finally:

@@ -90,8 +90,8 @@ class TaskSpec:
 class VisibilitySpec:
     """How each frame's visible instances and their pixel fractions are measured (sim.visibility)."""
 
-    method: str = VisibilityConfig.method  # merged | segmentation | rays
-    resolution: int | None = VisibilityConfig.resolution  # samples along the frame's longer side; null: every pixel
+    method: str = VisibilityConfig.method  # occlusion | merged | segmentation | rays
+    resolution: int | None = VisibilityConfig.resolution  # samples along the longer side; null: every pixel
 
     def config(self) -> VisibilityConfig:
         return VisibilityConfig(self.method, self.resolution)

@@ -10,19 +10,22 @@ from sim.metrics import MAX_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS
 from sim.tasks import VISIBLE_FRACTION
 
-VISIBILITY_METHODS = ("merged", "segmentation", "rays")
+VISIBILITY_METHODS = ("occlusion", "merged", "segmentation", "rays")
 
 
 @dataclass(frozen=True)
 class VisibilityConfig:
     """How visibility facts are measured. Bad values raise ValueError naming the field."""
 
-    method: str = "merged"
-    resolution: int | None = 144  # samples along the frame's longer side; None: the frame's own pixels
+    method: str = "occlusion"
+    resolution: int | None = None  # samples along the frame's longer side; None: the frame's own pixels
 
     def __post_init__(self) -> None:
         if self.method not in VISIBILITY_METHODS:
             raise ValueError(f"method: unknown {self.method!r} (choose from {', '.join(VISIBILITY_METHODS)})")
+        if self.method == "occlusion" and self.resolution is not None:
+            raise ValueError(f"resolution: the occlusion method counts the frame's own pixels, so it takes null, "
+                             f"got {self.resolution}")
         if self.resolution is not None and not 8 <= self.resolution <= 2048:
             raise ValueError(f"resolution: must be within 8..2048 or null, got {self.resolution}")
 

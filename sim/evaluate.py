@@ -245,7 +245,7 @@ class Evaluator:
     def __init__(self, cfg: RolloutConfig | None = None, scene_cfg: SceneConfig | None = None,
                  trace: bool = False):
         """`trace`: keep each episode's steps (poses, frames, actions, privileged facts) in its result, for
-        collecting data from closed-loop runs; it costs a segmentation render per step."""
+        collecting data from closed-loop runs; it costs a visibility pass per step."""
         self.cfg = cfg or RolloutConfig()
         self.scene_cfg = scene_cfg
         self.trace = trace
@@ -307,12 +307,15 @@ class Evaluator:
         for k in range(max_steps):
             state["step"] = k
             pose = state["pose"]
-            rgb, _, seg = world.render(pose, segmentation=recorder is not None)
+            if recorder is not None:  # a trace records what the frame shows
+                rgb, _, fractions = world.sense(pose)
+            else:
+                rgb, _, _ = world.render(pose, segmentation=False)
             observations.append(Observation(k, k * cfg.step_dt, rgb))
             distance = scene.grid.distance(metric, pose.x, pose.y)
             action, label, actor = self._decide(k, pose, distance, observations, spec, policy, supervisor)
             if recorder is not None:
-                recorder.add(k, pose, rgb, seg, action, distance, actor, label)
+                recorder.add(k, pose, rgb, fractions, action, distance, actor, label)
             if action.stop:
                 called_stop = True
                 break
@@ -354,17 +357,17 @@ class Evaluator:
             state["step"] = k
             place_people(world, spec, k)
             pose = state["pose"]
-            rgb, _, seg = world.render(pose)
-            frac = world.pixel_fractions(seg).get(slot, 0.0)
+            rgb, _, fractions = world.sense(pose)
+            frac = fractions.get(slot, 0.0)
             observations.append(Observation(k, k * cfg.step_dt, rgb))
             gap = math.hypot(target[k, 0] - pose.x, target[k, 1] - pose.y)
             if not meter.update(gap, frac) or k == last:
                 if recorder is not None:
-                    recorder.add(k, pose, rgb, seg, None, gap, supervisor.actor if supervisor else "policy", None)
+                    recorder.add(k, pose, rgb, fractions, None, gap, supervisor.actor if supervisor else "policy", None)
                 break
             action, label, actor = self._decide(k, pose, gap, observations, spec, policy, supervisor)
             if recorder is not None:
-                recorder.add(k, pose, rgb, seg, action, gap, actor, label)
+                recorder.add(k, pose, rgb, fractions, action, gap, actor, label)
             state["pose"], moved, blocked = self._drive(scene, executor, pose, action)
             length += moved
             collisions += blocked
@@ -433,10 +436,10 @@ class _Recorder:
         self.trace = EpisodeTrace(scene.seed, scene.scene_id, spec, goal_image, cfg.horizon, [],
                                   supervisor.mode if supervisor else "eval")
 
-    def add(self, k: int, pose: Pose, rgb: np.ndarray, seg: np.ndarray, action: Action | None,
+    def add(self, k: int, pose: Pose, rgb: np.ndarray, fractions: dict[int, float], action: Action | None,
             goal_distance: float, actor: str, label: Action | None) -> None:
         scene = self.scene
-        visible = scene.world.visible(pose, seg, self.cfg.visible_fraction)
+        visible = scene.world.visible_in(pose, fractions, self.cfg.visible_fraction)
         room = scene.layout.room_at(pose.x, pose.y)
         room_id = room.room_id if room else ""
         if room_id and room_id not in self.visited:

@@ -31,3 +31,37 @@ def configure(threads: int | None = None) -> None:
         os.environ["LP_NUM_THREADS"] = str(threads)
 
 configure()
+
+
+class GLCalls:
+    """The few raw OpenGL calls the occlusion pass makes (`sim.visibility.OcclusionPass`), bound with ctypes to
+    the library PyOpenGL picked for this backend (libOpenGL for EGL, libOSMesa for OSMesa).
+
+    PyOpenGL's own wrappers convert arguments and check glGetError after every call, 1-3 us each; a pass makes
+    about 40 calls a frame. Call them with the context current.
+    """
+
+    _SIGNATURES = {  # name: argument types (every call here returns void)
+        "glPushAttrib": "u", "glPopAttrib": "", "glPushClientAttrib": "u", "glPopClientAttrib": "",
+        "glColorMask": "bbbb", "glDepthMask": "b", "glDepthFunc": "u", "glEnable": "u", "glDisable": "u",
+        "glPolygonOffset": "ff", "glCullFace": "u", "glFrontFace": "u", "glStencilFunc": "uiu",
+        "glStencilOp": "uuu", "glClearStencil": "i", "glClearColor": "ffff", "glClear": "u", "glColor3ub": "bbb",
+        "glBindBuffer": "uu", "glBufferData": "uspu", "glGenBuffers": "ip", "glDeleteBuffers": "ip",
+        "glEnableClientState": "u", "glVertexPointer": "iuip", "glDrawArrays": "uii",
+        "glMatrixMode": "u", "glPushMatrix": "", "glPopMatrix": "", "glMultMatrixf": "p",
+        "glGenQueries": "ip", "glDeleteQueries": "ip", "glBeginQuery": "uu", "glEndQuery": "u",
+        "glGetQueryObjectuiv": "uup",
+    }
+
+    def __init__(self) -> None:
+        import ctypes
+
+        from OpenGL.platform import PLATFORM  # after configure(): PyOpenGL reads PYOPENGL_PLATFORM on import
+
+        library = ctypes.CDLL(PLATFORM.GL._name)  # its own handle: PyOpenGL's function objects stay untouched
+        types = {"u": ctypes.c_uint, "i": ctypes.c_int, "f": ctypes.c_float, "b": ctypes.c_ubyte,
+                 "p": ctypes.c_void_p, "s": ctypes.c_ssize_t}
+        for name, signature in self._SIGNATURES.items():
+            function = getattr(library, name)
+            function.argtypes, function.restype = [types[t] for t in signature], None
+            setattr(self, name[2:], function)

@@ -1,26 +1,25 @@
 """Which instances a frame shows, and how much of it each covers, without a second full-resolution render.
 
 A stored step needs only its RGB frame; the visibility facts (instances in view, their pixel fractions, the
-goal's visibility) are bookkeeping. Every method gives a small label image, a geom label per sample on a grid
-through the frame's pixel centres, whose label shares stand for the instances' pixel fractions:
+goal's visibility) are bookkeeping. Each method gives every label's pixel count and, for checks, a label image:
 
-- `merged` (the default): a segmentation pass at `resolution` pixels (the frame's longer side) of stand-ins that
-  the rendered model carries in a geom group of their own (`add_stand_ins`): each instance or person one mesh,
-  tessellated as MuJoCo draws its primitives, every wall one mesh, no floor or ceiling. On llvmpipe a pass costs
-  about 10 us per geom drawn beside its pixels, and an instance is a handful of primitives, so this draws the same
-  labels (all but a rare edge pixel) for about 0.6x the cost of the same pass over the rendered geoms; it shares
-  the RGB pass's kinematics, frustum test and render context;
+- `occlusion` (the default): right after the RGB pass, each instance's or person's stand-in in view
+  (`add_stand_ins`) is drawn again over the finished frame, depth-tested against the RGB pass's own depth buffer
+  and writing nothing, in an occlusion query that counts the pixels where it is the nearest surface: the
+  full-resolution segmentation's pixels (99.9996 % of them on 757 expert frames at 224 px), for the cost of the
+  instances' own triangles and pixels. Walls, floors and furniture need no second drawing: the depth buffer
+  holds them. `OcclusionPass`;
+- `merged`: a segmentation pass at `resolution` pixels (the frame's longer side) of the stand-ins and every wall
+  as one mesh, no floor or ceiling; at 144 px it agrees with full-resolution segmentation on 98.5 % of the
+  (frame, instance) pairs above the threshold and on 99.7 % of goal-visible flags (10,449 frames of every task in
+  15 apartments), and costs about 1.6x the `occlusion` pass in place;
 - `segmentation`: the segmentation pass of the rendered model itself, right after the RGB pass, reusing its scene
-  update; `resolution: None` draws it at the frame's own size, the reference the cheap settings are checked
-  against;
-- `rays`: `mj_multiRay` from the camera through a `resolution`-wide grid of pixel centres, no GL at all.
+  update; `resolution: None` draws it at the frame's own size, the reference the others are checked against;
+- `rays`: `mj_multiRay` from the camera through a `resolution`-wide grid of pixel centres, no GL at all (about
+  2 us a ray: a 32x32 grid costs more than a GL pass and agrees on only 93 %).
 
-`bench/visibility_agreement.py` measures them against full-resolution segmentation and prices them. Chosen by
-that measurement (10,449 frames of every task in 15 apartments at 224 px, half the goal episodes exploring, 1 %
-threshold): `merged` at 144 px agrees on 98.5 % of the (frame, instance) pairs above the threshold in either and on
-99.7 % of goal-visible flags, as 160 px does (98.6 %, 99.8 %), for about 0.08-0.15 ms less a frame (136 px: 98.5 %;
-earlier, on 7 apartments: 128 px 98.1 %, 112 px and 96 px 97.9 %, below the 98 % bar). Rays cost about 2 us each:
-a 32x32 grid costs more than the 144 px pass and agrees on only 93 %.
+`bench/visibility_agreement.py` measures them against full-resolution segmentation and prices them;
+`bench/visibility_pass_cost.py` prices them in place, as a rollout runs them.
 """
 
 from __future__ import annotations
@@ -414,3 +413,175 @@ class StandInPass:
         pixels = np.empty(self._shape, dtype=np.uint8)  # its own buffer: a pass outlives the next one
         mujoco.mjr_readPixels(pixels, None, self._rect, con)
         return LabelPass(pixels, id_labels(self.scene, self.geom_label, drawn))
+
+
+# the OpenGL enums the occlusion pass uses
+_GL_DEPTH_BUFFER_BIT, _GL_STENCIL_BUFFER_BIT, _GL_COLOR_BUFFER_BIT = 0x100, 0x400, 0x4000
+_GL_CURRENT_BIT, _GL_POLYGON_BIT, _GL_ENABLE_BIT, _GL_TRANSFORM_BIT = 0x1, 0x8, 0x2000, 0x1000
+_GL_CLIENT_VERTEX_ARRAY_BIT, _GL_MODELVIEW = 0x2, 0x1700
+_GL_NOTEQUAL, _GL_GEQUAL, _GL_KEEP, _GL_REPLACE, _GL_BACK, _GL_CCW = 0x205, 0x206, 0x1E00, 0x1E01, 0x405, 0x901
+_GL_CULL_FACE, _GL_STENCIL_TEST, _GL_POLYGON_OFFSET_FILL = 0xB44, 0xB90, 0x8037
+_GL_LIGHTING, _GL_TEXTURE_2D, _GL_BLEND, _GL_DITHER, _GL_FOG = 0xB50, 0xDE1, 0xBE2, 0xBD0, 0xB60
+_GL_ARRAY_BUFFER, _GL_STATIC_DRAW, _GL_VERTEX_ARRAY, _GL_FLOAT, _GL_TRIANGLES = 0x8892, 0x88E4, 0x8074, 0x1406, 0x4
+_GL_SAMPLES_PASSED, _GL_QUERY_RESULT = 0x8914, 0x8866
+# how much nearer than the frame's own surfaces a stand-in is drawn (glPolygonOffset: a share of the polygon's
+# depth slope and units of depth resolution; MuJoCo's depth is reversed, nearer is larger): its triangles are the
+# rendered primitives' own, but transformed once on the CPU instead of by GL. Chosen by measurement on 757 expert
+# frames at 224 px: (0.1, 32) labels 99.9996 % of pixels as full-resolution segmentation does, as do (0.1, 16),
+# (0.1, 64) and (0.05, 32); (1, 4) 99.975 %, (0, 4) 99.1 %. More slope lets hidden surfaces show at grazing angles
+OCCLUSION_DEPTH_OFFSET = (0.1, 32.0)
+
+
+def _moving_bodies(model: mujoco.MjModel) -> np.ndarray:
+    """Per body: can it move (a joint or a mocap body at or above it)?"""
+    moving = np.zeros(model.nbody, dtype=bool)
+    for body in range(1, model.nbody):  # a parent's id is below its children's
+        moving[body] = (moving[model.body_parentid[body]] or model.body_jntnum[body] > 0
+                        or model.body_mocapid[body] >= 0)
+    return moving
+
+
+class OcclusionPass:
+    """Visibility at the frame's own pixels from the RGB pass's own depth buffer, without drawing the scene again.
+
+    Right after the RGB pass, each instance's or person's stand-in in view (`add_stand_ins`) is drawn once more
+    over the finished frame, depth-tested against it and writing no colour or depth, and an occlusion query counts
+    its samples that pass: the pixels where it is the nearest surface, which are the pixels full-resolution
+    segmentation gives it. The walls, floors and everything else are already in the depth buffer, so only the
+    instances in view are drawn, and only their own pixels shaded. A stencil bit per pixel lets the first stand-in
+    to pass take it, so overlapping parts of one instance count once. `labels` draws the same fragments in label
+    colours instead, for checks and the label images `World.render` returns.
+    """
+
+    def __init__(self, model: mujoco.MjModel, geom_label: np.ndarray) -> None:
+        self.geom_label = geom_label
+        stand_ins = np.flatnonzero((model.geom_group == STAND_IN_GROUP) & (geom_label[:model.ngeom] >= 0))
+        self.labelled = np.zeros(model.ngeom, dtype=bool)
+        self.labelled[stand_ins] = True
+        data = mujoco.MjData(model)
+        mujoco.mj_kinematics(model, data)
+        moving = _moving_bodies(model)
+        self.fixed = np.zeros(model.ngeom, dtype=bool)  # drawn as stored, in the world's frame
+        self.first = np.zeros(model.ngeom, dtype=np.int32)  # each stand-in's vertices in the buffer
+        self.count = np.zeros(model.ngeom, dtype=np.int32)
+        triangles, start = [], 0
+        for g in stand_ins:
+            mesh = model.geom_dataid[g]
+            verts = model.mesh_vert[model.mesh_vertadr[mesh]:model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]]
+            faces = model.mesh_face[model.mesh_faceadr[mesh]:model.mesh_faceadr[mesh] + model.mesh_facenum[mesh]]
+            verts = verts.astype(np.float64)
+            if not moving[model.geom_bodyid[g]]:
+                verts = verts @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
+                self.fixed[g] = True
+            triangles.append(verts[faces.ravel()])
+            self.first[g], self.count[g] = start, len(triangles[-1])
+            start += len(triangles[-1])
+        self._vertices = np.ascontiguousarray(np.concatenate(triangles), dtype=np.float32)
+        self._results = np.zeros(len(stand_ins), dtype=np.uint32)
+        self._gl = None  # the calls, vertex buffer and queries, made in the render context on first use
+        self._buffer = np.zeros(1, dtype=np.uint32)
+        self._queries = np.zeros(len(stand_ins), dtype=np.uint32)
+        # the stencil value a pass marks the pixels it takes with: 1..255 in turn, the buffer cleared before 1, as
+        # MuJoCo's passes leave the stencil alone; a reflective material makes MuJoCo mark it too: cleared each time
+        self._mark = 0
+        self._reuse_marks = not (model.mat_reflectance > 0).any()
+
+    def counts(self, data: mujoco.MjData, in_view: np.ndarray, n_labels: int) -> np.ndarray:
+        """Pixels of each label 0..n_labels - 1 (floats holding whole numbers) in the frame just rendered."""
+        drawn = np.flatnonzero(in_view & self.labelled)
+        counts = np.zeros(n_labels)
+        if len(drawn):
+            self._draw(data, drawn, colours=False)
+            results, queries = self._results, self._queries
+            for k in range(len(drawn)):  # the first waits for the draws; the rest are ready by then
+                self._gl.GetQueryObjectuiv(int(queries[k]), _GL_QUERY_RESULT, results[k:].ctypes.data)
+            counts[self.geom_label[drawn]] = results[:len(drawn)]
+        return counts
+
+    def labels(self, data: mujoco.MjData, in_view: np.ndarray, rect: mujoco.MjrRect,
+               con: mujoco.MjrContext) -> np.ndarray:
+        """The top-row-first label image (-1: nothing labelled) of the frame just rendered, the same fragments
+        `counts` counts, in label colours over a cleared colour buffer."""
+        drawn = np.flatnonzero(in_view & self.labelled)
+        self._draw(data, drawn, colours=True)
+        pixels = np.empty((rect.height, rect.width, 3), dtype=np.uint8)
+        mujoco.mjr_readPixels(pixels, None, rect, con)
+        index = pixels[::-1, :, 0].astype(np.int32) | (pixels[::-1, :, 1].astype(np.int32) << 8)
+        return np.concatenate([[-1], self.geom_label[drawn]]).astype(LABEL_DTYPE).take(index)
+
+    def _draw(self, data: mujoco.MjData, drawn: np.ndarray, colours: bool) -> None:
+        """Draw the stand-ins `drawn` over the frame's depth buffer, each in an occlusion query or in the colour of
+        its place in `drawn` (1-based), and leave the GL state as MuJoCo left it."""
+        if self._gl is None:
+            self._upload()
+        gl = self._gl
+        gl.PushAttrib(_GL_ENABLE_BIT | _GL_COLOR_BUFFER_BIT | _GL_DEPTH_BUFFER_BIT | _GL_STENCIL_BUFFER_BIT
+                      | _GL_POLYGON_BIT | _GL_CURRENT_BIT | _GL_TRANSFORM_BIT)
+        gl.PushClientAttrib(_GL_CLIENT_VERTEX_ARRAY_BIT)
+        try:
+            for cap in (_GL_LIGHTING, _GL_TEXTURE_2D, _GL_BLEND, _GL_DITHER, _GL_FOG):
+                gl.Disable(cap)
+            gl.DepthMask(0)
+            gl.DepthFunc(_GL_GEQUAL)
+            gl.Enable(_GL_POLYGON_OFFSET_FILL)
+            gl.PolygonOffset(*OCCLUSION_DEPTH_OFFSET)
+            gl.Enable(_GL_CULL_FACE)
+            gl.CullFace(_GL_BACK)
+            gl.FrontFace(_GL_CCW)
+            self._mark = self._mark % 255 + 1 if self._reuse_marks else 1
+            clear = _GL_STENCIL_BUFFER_BIT if self._mark == 1 else 0  # marks of earlier passes differ from this one
+            gl.ClearStencil(0)
+            if colours:
+                gl.ColorMask(1, 1, 1, 1)
+                gl.ClearColor(0.0, 0.0, 0.0, 0.0)
+                clear |= _GL_COLOR_BUFFER_BIT
+            else:
+                gl.ColorMask(0, 0, 0, 0)
+            gl.Clear(clear)
+            gl.Enable(_GL_STENCIL_TEST)
+            gl.StencilFunc(_GL_NOTEQUAL, self._mark, 0xFF)  # a pixel no stand-in has passed at yet ...
+            gl.StencilOp(_GL_KEEP, _GL_KEEP, _GL_REPLACE)  # ... is taken by the first that does
+            gl.MatrixMode(_GL_MODELVIEW)  # MuJoCo's view of the frame's camera, left loaded
+            gl.BindBuffer(_GL_ARRAY_BUFFER, int(self._buffer[0]))
+            gl.EnableClientState(_GL_VERTEX_ARRAY)
+            gl.VertexPointer(3, _GL_FLOAT, 0, None)
+            for k, g in enumerate(drawn.tolist()):
+                if colours:
+                    gl.Color3ub((k + 1) & 0xFF, (k + 1) >> 8, 0)
+                else:
+                    gl.BeginQuery(_GL_SAMPLES_PASSED, int(self._queries[k]))
+                if self.fixed[g]:
+                    gl.DrawArrays(_GL_TRIANGLES, int(self.first[g]), int(self.count[g]))
+                else:
+                    pose = np.eye(4, dtype=np.float32)  # column-major: the transposed rotation, then the position
+                    pose[:3, :3] = data.geom_xmat[g].reshape(3, 3).T
+                    pose[3, :3] = data.geom_xpos[g]
+                    gl.PushMatrix()
+                    gl.MultMatrixf(pose.ctypes.data)
+                    gl.DrawArrays(_GL_TRIANGLES, int(self.first[g]), int(self.count[g]))
+                    gl.PopMatrix()
+                if not colours:
+                    gl.EndQuery(_GL_SAMPLES_PASSED)
+            gl.BindBuffer(_GL_ARRAY_BUFFER, 0)
+        finally:
+            gl.PopClientAttrib()
+            gl.PopAttrib()
+
+    def _upload(self) -> None:
+        """The vertex buffer and the queries, in the current GL context."""
+        from sim.gl import GLCalls
+
+        gl = GLCalls()
+        gl.GenBuffers(1, self._buffer.ctypes.data)
+        gl.BindBuffer(_GL_ARRAY_BUFFER, int(self._buffer[0]))
+        gl.BufferData(_GL_ARRAY_BUFFER, self._vertices.nbytes, self._vertices.ctypes.data, _GL_STATIC_DRAW)
+        gl.BindBuffer(_GL_ARRAY_BUFFER, 0)
+        gl.GenQueries(len(self._queries), self._queries.ctypes.data)
+        self._gl = gl
+
+    def free(self) -> None:
+        """Delete the vertex buffer and the queries (the render context current)."""
+        if self._gl is not None:
+            self._gl.DeleteBuffers(1, self._buffer.ctypes.data)
+            self._gl.DeleteQueries(len(self._queries), self._queries.ctypes.data)
+            self._gl = None

@@ -62,7 +62,7 @@ class ProbeWorld(World):
     def __init__(self, layout: Layout, cfg: RolloutConfig, candidates: Sequence[VisibilityConfig]) -> None:
         super().__init__(layout, cfg.camera, cfg.width, cfg.height, REFERENCE)
         self.candidates = tuple(candidates)
-        self.frames: list[tuple[np.ndarray, list[np.ndarray]]] = []
+        self.frames: list[tuple[dict[int, float], list[dict[int, float]]]] = []  # pixel fractions per frame
         self.seconds = [0.0] * len(self.candidates)
 
     def render(self, pose: Pose, depth: bool = False, segmentation: bool = True
@@ -70,12 +70,13 @@ class ProbeWorld(World):
         rgb, depth_img, labels = super().render(pose, depth, segmentation)
         if labels is not None:
             n = len(self.candidates)
-            measured: dict[int, np.ndarray] = {}
+            measured: dict[int, dict[int, float]] = {}
             for i in (k % n for k in range(len(self.frames), len(self.frames) + n)):  # rotating: none always first
+                self.restore_frame()  # as right after the RGB pass, for a pass over its depth buffer
                 started = time.process_time()
-                measured[i] = self.label_image(self.candidates[i])
+                measured[i] = self.fractions(self.candidates[i])  # as a rollout measures them
                 self.seconds[i] += time.process_time() - started
-            self.frames.append((labels, [measured[i] for i in range(n)]))
+            self.frames.append((self.pixel_fractions(labels), [measured[i] for i in range(n)]))
         return rgb, depth_img, labels
 
     def sense(self, pose: Pose, depth: bool = False) -> tuple[np.ndarray, np.ndarray | None, dict[int, float]]:
@@ -84,8 +85,8 @@ class ProbeWorld(World):
         return rgb, depth_img, self.pixel_fractions(labels)
 
 
-def _above(world: World, labels: np.ndarray, threshold: float) -> dict[int, float]:
-    return {k: f for k, f in world.pixel_fractions(labels).items() if f >= threshold}
+def _above(fractions: dict[int, float], threshold: float) -> dict[int, float]:
+    return {k: f for k, f in fractions.items() if f >= threshold}
 
 
 def measure_agreement(scene_seeds: Iterable[int], episodes_per_task: int, candidates: Sequence[VisibilityConfig],
@@ -113,9 +114,9 @@ def measure_agreement(scene_seeds: Iterable[int], episodes_per_task: int, candid
                         goal = {k for k, inst in enumerate(built.layout.instances)
                                 if inst.instance_id in spec.goal.instance_ids}
                     for reference, measured in probe.frames:
-                        ref = _above(probe, reference, threshold)
-                        for result, labels in zip(results, measured, strict=True):
-                            got = _above(probe, labels, threshold)
+                        ref = _above(reference, threshold)
+                        for result, fractions in zip(results, measured, strict=True):
+                            got = _above(fractions, threshold)
                             result.frames += 1
                             result.instance_pairs += len(probe.labels)
                             result.pairs += len(ref.keys() | got.keys())

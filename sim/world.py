@@ -16,6 +16,7 @@ from sim.records import Pose, VisibleInstance, wrap
 from sim.visibility import (
     CulledView,
     LabelPass,
+    OcclusionPass,
     Portals,
     RayGrid,
     StandInPass,
@@ -74,6 +75,8 @@ class World:
         self._geom_label = np.append(body_label[self.model.geom_bodyid], -1)
         self._ray_grids: dict[VisibilityConfig, RayGrid] = {}
         self._stand_in_passes: dict[tuple[int, int], StandInPass] = {}
+        self._occlusion: OcclusionPass | None = None
+        self._frame_in_buffer = False  # does the framebuffer still hold the depth of the frame last rendered?
         self._rgb_geoms = self._view.option.geomgroup[self.model.geom_group] != 0  # what an RGB pass may draw
         self._in_view = np.ones(self.model.ngeom, dtype=bool)  # the frustum test of the last render
         self._centers = np.array([[i.x, i.y] for i in layout.instances] + [[0.0, 0.0]] * PERSON_SLOTS)
@@ -112,6 +115,8 @@ class World:
     def close(self) -> None:
         if self._mjr is not None:
             self._gl.make_current()
+            if self._occlusion is not None:
+                self._occlusion.free()
             self._mjr.free()
             self._mjr = self._gl = None
 
@@ -152,20 +157,36 @@ class World:
                ) -> tuple[np.ndarray, np.ndarray | None, np.ndarray | None]:
         """RGB (H, W, 3) uint8, optional depth (H, W) float32 metres, optional label image on the visibility grid.
 
-        One scene update serves every pass; the label image is `self.visibility`'s (rows, cols) grid, full
-        resolution only when it asks for it, so visibility costs a small pass instead of a second frame.
+        One scene update serves every pass; the label image is `self.visibility`'s (rows, cols) grid, and the
+        default `occlusion` method draws only the instances in view over the RGB pass's own depth buffer, so
+        visibility costs a small pass instead of a second frame.
         """
-        rgb, depth_img, con = self._frame(pose, depth)
-        return rgb, depth_img, self._label_pass(self.visibility, con).labels() if segmentation else None
+        rgb, con = self._frame(pose)
+        labels = self._label_pass(self.visibility, con).labels() if segmentation else None
+        return rgb, self._depth(con) if depth else None, labels
 
     def sense(self, pose: Pose, depth: bool = False) -> tuple[np.ndarray, np.ndarray | None, dict[int, float]]:
         """`render`, its visibility pass reduced straight to `pixel_fractions` (what a rollout records)."""
-        rgb, depth_img, con = self._frame(pose, depth)
-        labelled = self._label_pass(self.visibility, con)
-        return rgb, depth_img, self._fractions(labelled.counts(len(self.labels)), labelled.size)
+        rgb, con = self._frame(pose)
+        fractions = self._fractions(*self._pixel_counts(self.visibility, con))
+        return rgb, self._depth(con) if depth else None, fractions
 
-    def _frame(self, pose: Pose, depth: bool) -> tuple[np.ndarray, np.ndarray | None, mujoco.MjrContext]:
-        """The RGB frame (and depth) at `pose`, the render context left current for the label pass."""
+    def fractions(self, visibility: VisibilityConfig | None = None) -> dict[int, float]:
+        """`pixel_fractions` of the state last rendered, measured as `visibility` says (default: this world's
+        own) the way a rollout measures them: without a label image where the method can."""
+        return self._fractions(*self._pixel_counts(visibility or self.visibility, None))
+
+    def _pixel_counts(self, visibility: VisibilityConfig, con: mujoco.MjrContext | None) -> tuple[np.ndarray, int]:
+        """(pixels of each label, pixels in all) of the state last rendered; `con` as for `_label_pass`."""
+        if visibility.method == "occlusion":
+            occlusion, _ = self._occlusion_pass(con)
+            return occlusion.counts(self.data, self._in_view, len(self.labels)), self.width * self.height
+        labelled = self._label_pass(visibility, con)
+        return labelled.counts(len(self.labels)), labelled.size
+
+    def _frame(self, pose: Pose) -> tuple[np.ndarray, mujoco.MjrContext]:
+        """The RGB frame at `pose`, the render context left current for the label pass, the frame's depth in its
+        framebuffer."""
         self.set_robot(pose)
         mujoco.mj_kinematics(self.model, self.data)
         mujoco.mj_camlight(self.model, self.data)
@@ -174,8 +195,8 @@ class World:
         rgb = np.empty((self.height, self.width, 3), dtype=np.uint8)
         mujoco.mjr_render(self._rect, self._scene, con)
         mujoco.mjr_readPixels(rgb, None, self._rect, con)
-        rgb = rgb[::-1].copy()  # GL rows run bottom-up
-        return rgb, self._depth(con) if depth else None, con
+        self._frame_in_buffer = True
+        return rgb[::-1].copy(), con  # GL rows run bottom-up
 
     def label_image(self, visibility: VisibilityConfig | None = None) -> np.ndarray:
         """The label image (-1: walls, floors, nothing) of the state last rendered, measured as `visibility`
@@ -185,6 +206,9 @@ class World:
     def _label_pass(self, visibility: VisibilityConfig, con: mujoco.MjrContext | None) -> LabelPass:
         """`con`: the render context already current (a render in progress), or None to make it so."""
         cols, rows = visibility.grid(self.width, self.height)
+        if visibility.method == "occlusion":
+            occlusion, con = self._occlusion_pass(con)
+            return LabelPass(image=occlusion.labels(self.data, self._in_view, self._rect, con))
         if visibility.method == "rays":
             if visibility not in self._ray_grids:
                 self._ray_grids[visibility] = RayGrid(self.model, self._view.camera.fixedcamid, cols, rows, self.width,
@@ -193,15 +217,33 @@ class World:
         if visibility.method == "merged":
             if (cols, rows) not in self._stand_in_passes:
                 self._stand_in_passes[cols, rows] = StandInPass(self.model, self._view, self._geom_label, cols, rows)
+            self._frame_in_buffer = False
             return self._stand_in_passes[cols, rows].label_pass(self.data, self._in_view, con or self._context())
         pixels = np.empty((rows, cols, 3), dtype=np.uint8)
         self._id_pass(mujoco.MjrRect(0, 0, cols, rows), con or self._context(), pixels, None)
         drawn = np.flatnonzero(self._in_view & self._rgb_geoms)
         return LabelPass(pixels, id_labels(self._scene, self._geom_label, drawn))
 
+    def restore_frame(self) -> mujoco.MjrContext:
+        """Make the render context current, the frame last rendered in its framebuffer: drawn again (its scene as
+        it was) when another pass has drawn since. A pass over the frame's own depth buffer then runs as it does
+        right after the RGB pass; checks that interleave passes call it before timing one."""
+        con = self._context()
+        if not self._frame_in_buffer:
+            mujoco.mjr_render(self._rect, self._scene, con)
+            self._frame_in_buffer = True
+        return con
+
+    def _occlusion_pass(self, con: mujoco.MjrContext | None) -> tuple[OcclusionPass, mujoco.MjrContext]:
+        """The occlusion pass and the render context current, the frame last rendered in the framebuffer."""
+        if self._occlusion is None:
+            self._occlusion = OcclusionPass(self.model, self._geom_label)
+        return self._occlusion, con or self.restore_frame()
+
     def _id_pass(self, rect: mujoco.MjrRect, con: mujoco.MjrContext, rgb: np.ndarray | None,
                  depth: np.ndarray | None) -> None:
         """Draw the scene in segmentation colours (exact ids, exact depth far away) and read it back."""
+        self._frame_in_buffer = False
         flags = self._scene.flags
         flags[mujoco.mjtRndFlag.mjRND_SEGMENT] = flags[mujoco.mjtRndFlag.mjRND_IDCOLOR] = 1
         try:

@@ -32,17 +32,19 @@ def test_default_visibility_agrees_with_full_resolution_segmentation():
 
 def test_probe_world_times_its_candidates_in_a_rotating_order(scene_and_poses):
     """No candidate always runs right after the reference pass (its timing would carry that pass's caches);
-    each frame still lists the candidates' label images in the order given."""
+    each frame still lists the candidates' pixel fractions in the order given."""
     scene, poses = scene_and_poses
     candidates = [VisibilityConfig("merged", 48), VisibilityConfig("segmentation", 32), VisibilityConfig("rays", 16)]
     with ProbeWorld(scene.layout, RolloutConfig(width=96, height=96), candidates) as probe:
         calls: list[VisibilityConfig] = []
-        measure = probe.label_image
-        probe.label_image = lambda visibility=None: calls.append(visibility) or measure(visibility)
+        measure = probe.fractions
+        probe.fractions = lambda visibility=None: calls.append(visibility) or measure(visibility)
         for pose in poses[:3]:
             probe.render(pose)
         assert calls == [*candidates, *candidates[1:], candidates[0], candidates[2], *candidates[:2]]
-        assert [[m.shape for m in measured] for _, measured in probe.frames] == [[(48, 48), (32, 32), (16, 16)]] * 3
+        assert len(probe.frames) == 3
+        assert probe.frames[-1][1] == [measure(c) for c in candidates]
+        assert len({tuple(f.items()) for f in probe.frames[-1][1]}) == 3  # the grids differ: so would a swap
 
 
 @pytest.fixture(scope="module")
@@ -102,6 +104,9 @@ def test_label_grid_keeps_the_aspect_and_never_exceeds_the_frame():
         VisibilityConfig("lidar", 96)
     with pytest.raises(ValueError, match="resolution"):
         VisibilityConfig("rays", 4)
+    with pytest.raises(ValueError, match="resolution: the occlusion method counts the frame's own pixels"):
+        VisibilityConfig("occlusion", 96)
+    assert VisibilityConfig().grid(224, 160) == (224, 160)
 
 
 def test_recipe_visibility_reaches_the_rollouts_and_the_manifest():
@@ -136,6 +141,42 @@ def test_sense_counts_the_label_image_without_building_it(scene_and_poses, visib
             assert fractions == world.pixel_fractions(labels)
             seen |= fractions.keys()
         assert len(seen) >= 5
+
+
+def test_occlusion_labels_what_full_resolution_segmentation_labels(scene_and_poses):
+    """The default method (the instances' stand-ins depth-tested against the RGB pass's own depth buffer) gives the
+    full-resolution label image but for a rare edge pixel, people included, and facing a wall from close by; its
+    occlusion queries count exactly that image's pixels; and the frames and depth maps stay mujoco.Renderer's bytes
+    with the pass drawn between them (it leaves MuJoCo's GL state as it found it)."""
+    import mujoco  # after sim: sim picks the headless GL backend before MuJoCo loads
+
+    scene, poses = scene_and_poses
+    with World(scene.layout, "habitat", 96, 96) as world:
+        assert world.visibility.method == "occlusion"
+        person = scene.layout.instances[0]
+        world.set_person(1, person.x + 0.6, person.y, 0.0)
+        reference = mujoco.Renderer(world.model, 96, 96)
+        agree, labelled = [], set()
+        try:
+            for pose in poses:
+                rgb, _, fractions = world.sense(pose)
+                reference.update_scene(world.data, camera="head")
+                assert np.array_equal(rgb, reference.render())
+                again, depth, labels = world.render(pose, depth=True)
+                reference.enable_depth_rendering()
+                assert np.array_equal(again, rgb) and np.array_equal(depth, reference.render())
+                reference.disable_depth_rendering()
+                assert fractions == world.pixel_fractions(labels)
+                full = world.label_image(FULL)
+                agree.append(np.mean(labels == full))
+                labelled |= set(np.unique(labels).tolist())
+        finally:
+            reference.close()
+        assert min(agree) > 0.995 and np.mean(agree) > 0.999, (min(agree), np.mean(agree))
+        assert len(labelled) >= 6 and len(scene.layout.instances) + 1 in labelled  # instances and person slot 1
+        room = scene.layout.rooms[0].rect
+        world.render(Pose(room.x0 + 0.3, room.center[1], math.pi))  # facing the room's west wall from 0.3 m
+        assert np.mean(world.label_image() == world.label_image(FULL)) > 0.999
 
 
 def test_merged_stand_in_labels_what_the_segmentation_pass_labels(scene_and_poses):
@@ -178,9 +219,9 @@ def _same_with_and_without_walls_culling(world: World, pose: Pose, drawn: dict[b
     images = []
     for culled in (True, False):
         with contextlib.nullcontext() if culled else _frustum_test_alone(world):
-            rgb, _, merged = world.render(pose)
+            rgb, _, labels = world.render(pose)
             drawn[culled] += int((world._in_view & world._rgb_geoms).sum())
-            images.append((rgb, merged, world.label_image(FULL)))
+            images.append((rgb, labels, world.label_image(FULL)))
     for culled, reference in zip(*images, strict=True):
         assert np.array_equal(culled, reference)
 
