@@ -48,7 +48,7 @@ cfg = rollout_config(recipe)
 def rgb_cpu_seconds():  # of `frames` raw RGB frames on the first apartment, its scene built outside the timing
     scene = Scene.build(units[0].scene_seed, rollout=cfg)
     try:
-        return render_fps(scene, camera_poses(scene, cfg, 0, want=200), frames, segmentation=False)[2]
+        return render_fps(scene, camera_poses(scene, cfg, 0, want=200), frames, visibility=False)[2]
     finally:
         scene.close()
 

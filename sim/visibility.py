@@ -461,26 +461,26 @@ class OcclusionPass:
         data = mujoco.MjData(model)
         mujoco.mj_kinematics(model, data)
         moving = _moving_bodies(model)
-        self.fixed = np.zeros(model.ngeom, dtype=bool)  # drawn as stored, in the world's frame
-        self.first = np.zeros(model.ngeom, dtype=np.int32)  # each stand-in's vertices in the buffer
-        self.count = np.zeros(model.ngeom, dtype=np.int32)
+        # stand-in geom -> (its first vertex in the buffer, its vertices, stored in the world's frame?)
+        self.ranges: dict[int, tuple[int, int, bool]] = {}
         triangles, start = [], 0
-        for g in stand_ins:
+        for g in stand_ins.tolist():
             mesh = model.geom_dataid[g]
             verts = model.mesh_vert[model.mesh_vertadr[mesh]:model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]]
             faces = model.mesh_face[model.mesh_faceadr[mesh]:model.mesh_faceadr[mesh] + model.mesh_facenum[mesh]]
             verts = verts.astype(np.float64)
-            if not moving[model.geom_bodyid[g]]:
+            fixed = not moving[model.geom_bodyid[g]]
+            if fixed:
                 verts = verts @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
-                self.fixed[g] = True
             triangles.append(verts[faces.ravel()])
-            self.first[g], self.count[g] = start, len(triangles[-1])
+            self.ranges[g] = (start, len(triangles[-1]), fixed)
             start += len(triangles[-1])
         self._vertices = np.ascontiguousarray(np.concatenate(triangles), dtype=np.float32)
         self._results = np.zeros(len(stand_ins), dtype=np.uint32)
         self._gl = None  # the calls, vertex buffer and queries, made in the render context on first use
         self._buffer = np.zeros(1, dtype=np.uint32)
         self._queries = np.zeros(len(stand_ins), dtype=np.uint32)
+        self._query_ids: list[int] = []  # the same, as Python ints for the calls
         # the stencil value a pass marks the pixels it takes with: 1..255 in turn, the buffer cleared before 1, as
         # MuJoCo's passes leave the stencil alone; a reflective material makes MuJoCo mark it too: cleared each time
         self._mark = 0
@@ -488,26 +488,31 @@ class OcclusionPass:
 
     def counts(self, data: mujoco.MjData, in_view: np.ndarray, n_labels: int) -> np.ndarray:
         """Pixels of each label 0..n_labels - 1 (floats holding whole numbers) in the frame just rendered."""
-        drawn = np.flatnonzero(in_view & self.labelled)
+        drawn = self._in_drawing_order(in_view)
         counts = np.zeros(n_labels)
         if len(drawn):
             self._draw(data, drawn, colours=False)
-            results, queries = self._results, self._queries
-            for k in range(len(drawn)):  # the first waits for the draws; the rest are ready by then
-                self._gl.GetQueryObjectuiv(int(queries[k]), _GL_QUERY_RESULT, results[k:].ctypes.data)
-            counts[self.geom_label[drawn]] = results[:len(drawn)]
+            result, at = self._gl.GetQueryObjectuiv, self._results.ctypes.data
+            for k, query in enumerate(self._query_ids[:len(drawn)]):  # the first waits for the draws
+                result(query, _GL_QUERY_RESULT, at + 4 * k)
+            counts[self.geom_label[drawn]] = self._results[:len(drawn)]
         return counts
 
     def labels(self, data: mujoco.MjData, in_view: np.ndarray, rect: mujoco.MjrRect,
                con: mujoco.MjrContext) -> np.ndarray:
         """The top-row-first label image (-1: nothing labelled) of the frame just rendered, the same fragments
         `counts` counts, in label colours over a cleared colour buffer."""
-        drawn = np.flatnonzero(in_view & self.labelled)
+        drawn = self._in_drawing_order(in_view)
         self._draw(data, drawn, colours=True)
         pixels = np.empty((rect.height, rect.width, 3), dtype=np.uint8)
         mujoco.mjr_readPixels(pixels, None, rect, con)
         index = pixels[::-1, :, 0].astype(np.int32) | (pixels[::-1, :, 1].astype(np.int32) << 8)
         return np.concatenate([[-1], self.geom_label[drawn]]).astype(LABEL_DTYPE).take(index)
+
+    def _in_drawing_order(self, in_view: np.ndarray) -> np.ndarray:
+        """The stand-ins in view, last geom first: the first to pass at a pixel takes it, so where two coincide
+        (two people on one spot) the later geom wins, as it does in MuJoCo's segmentation pass."""
+        return np.flatnonzero(in_view & self.labelled)[::-1]
 
     def _draw(self, data: mujoco.MjData, drawn: np.ndarray, colours: bool) -> None:
         """Draw the stand-ins `drawn` over the frame's depth buffer, each in an occlusion query or in the colour of
@@ -549,16 +554,17 @@ class OcclusionPass:
                 if colours:
                     gl.Color3ub((k + 1) & 0xFF, (k + 1) >> 8, 0)
                 else:
-                    gl.BeginQuery(_GL_SAMPLES_PASSED, int(self._queries[k]))
-                if self.fixed[g]:
-                    gl.DrawArrays(_GL_TRIANGLES, int(self.first[g]), int(self.count[g]))
+                    gl.BeginQuery(_GL_SAMPLES_PASSED, self._query_ids[k])
+                first, count, fixed = self.ranges[g]
+                if fixed:
+                    gl.DrawArrays(_GL_TRIANGLES, first, count)
                 else:
                     pose = np.eye(4, dtype=np.float32)  # column-major: the transposed rotation, then the position
                     pose[:3, :3] = data.geom_xmat[g].reshape(3, 3).T
                     pose[3, :3] = data.geom_xpos[g]
                     gl.PushMatrix()
                     gl.MultMatrixf(pose.ctypes.data)
-                    gl.DrawArrays(_GL_TRIANGLES, int(self.first[g]), int(self.count[g]))
+                    gl.DrawArrays(_GL_TRIANGLES, first, count)
                     gl.PopMatrix()
                 if not colours:
                     gl.EndQuery(_GL_SAMPLES_PASSED)
@@ -577,6 +583,7 @@ class OcclusionPass:
         gl.BufferData(_GL_ARRAY_BUFFER, self._vertices.nbytes, self._vertices.ctypes.data, _GL_STATIC_DRAW)
         gl.BindBuffer(_GL_ARRAY_BUFFER, 0)
         gl.GenQueries(len(self._queries), self._queries.ctypes.data)
+        self._query_ids = self._queries.tolist()
         self._gl = gl
 
     def free(self) -> None:

@@ -231,6 +231,7 @@ class World:
         con = self._context()
         if not self._frame_in_buffer:
             mujoco.mjr_render(self._rect, self._scene, con)
+            mujoco.mjr_finish()  # drawn now, as the RGB pass's readback draws it, not in the next pass's wait
             self._frame_in_buffer = True
         return con
 
