@@ -448,9 +448,13 @@ class OcclusionPass:
     over the finished frame, depth-tested against it and writing no colour or depth, and an occlusion query counts
     its samples that pass: the pixels where it is the nearest surface, which are the pixels full-resolution
     segmentation gives it. The walls, floors and everything else are already in the depth buffer, so only the
-    instances in view are drawn, and only their own pixels shaded. A stencil bit per pixel lets the first stand-in
+    instances in view are drawn, and only their own pixels shaded. A stencil mark per pixel lets the first stand-in
     to pass take it, so overlapping parts of one instance count once. `labels` draws the same fragments in label
     colours instead, for checks and the label images `World.render` returns.
+
+    It draws with what MuJoCo's RGB pass leaves behind: its framebuffer bound, its camera's projection and view
+    loaded, its reversed depth; `tests/test_visibility.py` checks the labels against full-resolution segmentation
+    and the frames against `mujoco.Renderer`'s with the pass drawn between them.
     """
 
     def __init__(self, model: mujoco.MjModel, geom_label: np.ndarray) -> None:
@@ -481,10 +485,9 @@ class OcclusionPass:
         self._buffer = np.zeros(1, dtype=np.uint32)
         self._queries = np.zeros(len(stand_ins), dtype=np.uint32)
         self._query_ids: list[int] = []  # the same, as Python ints for the calls
-        # the stencil value a pass marks the pixels it takes with: 1..255 in turn, the buffer cleared before 1, as
-        # MuJoCo's passes leave the stencil alone; a reflective material makes MuJoCo mark it too: cleared each time
+        # the stencil value a pass marks the pixels it takes with: 1..255 in turn, the buffer cleared before 1, since
+        # MuJoCo's passes leave the stencil alone (it marks it only for reflective materials: mjcf.py has none)
         self._mark = 0
-        self._reuse_marks = not (model.mat_reflectance > 0).any()
 
     def counts(self, data: mujoco.MjData, in_view: np.ndarray, n_labels: int) -> np.ndarray:
         """Pixels of each label 0..n_labels - 1 (floats holding whole numbers) in the frame just rendered."""
@@ -533,7 +536,7 @@ class OcclusionPass:
             gl.Enable(_GL_CULL_FACE)
             gl.CullFace(_GL_BACK)
             gl.FrontFace(_GL_CCW)
-            self._mark = self._mark % 255 + 1 if self._reuse_marks else 1
+            self._mark = self._mark % 255 + 1
             clear = _GL_STENCIL_BUFFER_BIT if self._mark == 1 else 0  # marks of earlier passes differ from this one
             gl.ClearStencil(0)
             if colours:
