@@ -6,7 +6,7 @@ goal's visibility) are bookkeeping. Each method gives every label's pixel count 
 - `occlusion` (the default): right after the RGB pass, each instance's or person's stand-in in view
   (`add_stand_ins`) is drawn again over the finished frame, depth-tested against the RGB pass's own depth buffer
   and writing nothing, in an occlusion query that counts the pixels where it is the nearest surface: the
-  full-resolution segmentation's pixels (99.9996 % of them on 757 expert frames at 224 px), for the cost of the
+  full-resolution segmentation's pixels (99.9995 % of them on 757 expert frames at 224 px), for the cost of the
   instances' own triangles and pixels. Walls, floors and furniture need no second drawing: the depth buffer
   holds them. `OcclusionPass`;
 - `merged`: a segmentation pass at `resolution` pixels (the frame's longer side) of the stand-ins and every wall
