@@ -527,6 +527,7 @@ class OcclusionPass:
                       | _GL_POLYGON_BIT | _GL_CURRENT_BIT | _GL_TRANSFORM_BIT)
         gl.PushClientAttrib(_GL_CLIENT_VERTEX_ARRAY_BIT)
         try:
+            gl.ClearStencil(0)
             for cap in (_GL_LIGHTING, _GL_TEXTURE_2D, _GL_BLEND, _GL_DITHER, _GL_FOG):
                 gl.Disable(cap)
             gl.DepthMask(0)
@@ -538,7 +539,6 @@ class OcclusionPass:
             gl.FrontFace(_GL_CCW)
             self._mark = self._mark % 255 + 1
             clear = _GL_STENCIL_BUFFER_BIT if self._mark == 1 else 0  # marks of earlier passes differ from this one
-            gl.ClearStencil(0)
             if colours:
                 gl.ColorMask(1, 1, 1, 1)
                 gl.ClearColor(0.0, 0.0, 0.0, 0.0)
@@ -587,6 +587,7 @@ class OcclusionPass:
         gl.BindBuffer(_GL_ARRAY_BUFFER, 0)
         gl.GenQueries(len(self._queries), self._queries.ctypes.data)
         self._query_ids = self._queries.tolist()
+        self._mark = 0  # a new render context's stencil holds anything: its first pass clears it
         self._gl = gl
 
     def free(self) -> None:
