@@ -74,7 +74,7 @@ def main() -> dict:
     print(f"{'candidate':<20}{'pairs':>7}{'pair agr.':>11}{'goal agr.':>11}{'ms/frame':>10}{'x RGB':>8}")
     rows = {}
     for config, result in zip(args.candidates, results, strict=True):
-        name = f"{config.method}:{config.resolution}"
+        name = f"{config.method}:{config.resolution or 'full'}"
         row = result.as_dict() | {"vs_rgb_frame": round(result.seconds / result.frames / (rgb / 1e3), 3)}
         rows[name] = row
         ok = row["pair_agreement"] >= TARGETS["pair_agreement"] and row["goal_agreement"] >= TARGETS["goal_agreement"]
