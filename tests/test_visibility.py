@@ -177,6 +177,12 @@ def test_occlusion_labels_what_full_resolution_segmentation_labels(scene_and_pos
         room = scene.layout.rooms[0].rect
         world.render(Pose(room.x0 + 0.3, room.center[1], math.pi))  # facing the room's west wall from 0.3 m
         assert np.mean(world.label_image() == world.label_image(FULL)) > 0.999
+    with World(scene.layout, "go2", 96, 72) as low:  # a wider, lower camera, a frame that is not square
+        agree = []
+        for pose in poses:
+            _, _, labels = low.render(pose)
+            agree.append(np.mean(labels == low.label_image(FULL)))
+        assert labels.shape == (72, 96) and np.mean(agree) > 0.999, np.mean(agree)
 
 
 def test_merged_stand_in_labels_what_the_segmentation_pass_labels(scene_and_poses):
