@@ -27,10 +27,12 @@ from __future__ import annotations
 import functools
 import math
 from dataclasses import dataclass
+from types import SimpleNamespace
 
 import cv2
 import mujoco
 import numpy as np
+from OpenGL import GL
 
 from sim.config import VisibilityConfig as VisibilityConfig  # re-exported: the method's settings
 from sim.layout import WALL_HEIGHT, Layout
@@ -415,15 +417,15 @@ class StandInPass:
         return LabelPass(pixels, id_labels(self.scene, self.geom_label, drawn))
 
 
-# the OpenGL enums the occlusion pass uses
-_GL_DEPTH_BUFFER_BIT, _GL_STENCIL_BUFFER_BIT, _GL_COLOR_BUFFER_BIT = 0x100, 0x400, 0x4000
-_GL_CURRENT_BIT, _GL_POLYGON_BIT, _GL_ENABLE_BIT, _GL_TRANSFORM_BIT = 0x1, 0x8, 0x2000, 0x1000
-_GL_CLIENT_VERTEX_ARRAY_BIT, _GL_MODELVIEW = 0x2, 0x1700
-_GL_NOTEQUAL, _GL_GEQUAL, _GL_KEEP, _GL_REPLACE, _GL_BACK, _GL_CCW = 0x205, 0x206, 0x1E00, 0x1E01, 0x405, 0x901
-_GL_CULL_FACE, _GL_STENCIL_TEST, _GL_POLYGON_OFFSET_FILL = 0xB44, 0xB90, 0x8037
-_GL_LIGHTING, _GL_TEXTURE_2D, _GL_BLEND, _GL_DITHER, _GL_FOG = 0xB50, 0xDE1, 0xBE2, 0xBD0, 0xB60
-_GL_ARRAY_BUFFER, _GL_STATIC_DRAW, _GL_VERTEX_ARRAY, _GL_FLOAT, _GL_TRIANGLES = 0x8892, 0x88E4, 0x8074, 0x1406, 0x4
-_GL_SAMPLES_PASSED, _GL_QUERY_RESULT = 0x8914, 0x8866
+# the OpenGL enums the occlusion pass uses, as plain ints (PyOpenGL's constants cost a conversion per call;
+# the calls themselves: sim.gl.GLCalls)
+_GL = SimpleNamespace(**{name: int(getattr(GL, f"GL_{name}")) for name in (
+    "ARRAY_BUFFER", "BACK", "BLEND", "CCW", "CLIENT_VERTEX_ARRAY_BIT", "COLOR_BUFFER_BIT", "CULL_FACE",
+    "CURRENT_BIT", "DEPTH_BUFFER_BIT", "DITHER", "ENABLE_BIT", "FLOAT", "FOG", "GEQUAL", "KEEP", "LIGHTING",
+    "MODELVIEW", "NOTEQUAL", "POLYGON_BIT", "POLYGON_OFFSET_FILL", "QUERY_RESULT", "REPLACE", "SAMPLES_PASSED",
+    "STATIC_DRAW", "STENCIL_BUFFER_BIT", "STENCIL_TEST", "TEXTURE_2D", "TRANSFORM_BIT", "TRIANGLES",
+    "VERTEX_ARRAY",
+)})
 # how much nearer than the frame's own surfaces a stand-in is drawn (glPolygonOffset: a share of the polygon's
 # depth slope and units of depth resolution; MuJoCo's depth is reversed, nearer is larger): its triangles are the
 # rendered primitives' own, but transformed once on the CPU instead of by GL. Chosen by measurement on 757 expert
@@ -497,7 +499,7 @@ class OcclusionPass:
             self._draw(data, drawn, colours=False)
             result, at = self._gl.GetQueryObjectuiv, self._results.ctypes.data
             for k, query in enumerate(self._query_ids[:len(drawn)]):  # the first waits for the draws
-                result(query, _GL_QUERY_RESULT, at + 4 * k)
+                result(query, _GL.QUERY_RESULT, at + 4 * k)
             counts[self.geom_label[drawn]] = self._results[:len(drawn)]
         return counts
 
@@ -523,55 +525,55 @@ class OcclusionPass:
         if self._gl is None:
             self._upload()
         gl = self._gl
-        gl.PushAttrib(_GL_ENABLE_BIT | _GL_COLOR_BUFFER_BIT | _GL_DEPTH_BUFFER_BIT | _GL_STENCIL_BUFFER_BIT
-                      | _GL_POLYGON_BIT | _GL_CURRENT_BIT | _GL_TRANSFORM_BIT)
-        gl.PushClientAttrib(_GL_CLIENT_VERTEX_ARRAY_BIT)
+        gl.PushAttrib(_GL.ENABLE_BIT | _GL.COLOR_BUFFER_BIT | _GL.DEPTH_BUFFER_BIT | _GL.STENCIL_BUFFER_BIT
+                      | _GL.POLYGON_BIT | _GL.CURRENT_BIT | _GL.TRANSFORM_BIT)
+        gl.PushClientAttrib(_GL.CLIENT_VERTEX_ARRAY_BIT)
         try:
             gl.ClearStencil(0)
-            for cap in (_GL_LIGHTING, _GL_TEXTURE_2D, _GL_BLEND, _GL_DITHER, _GL_FOG):
+            for cap in (_GL.LIGHTING, _GL.TEXTURE_2D, _GL.BLEND, _GL.DITHER, _GL.FOG):
                 gl.Disable(cap)
             gl.DepthMask(0)
-            gl.DepthFunc(_GL_GEQUAL)
-            gl.Enable(_GL_POLYGON_OFFSET_FILL)
+            gl.DepthFunc(_GL.GEQUAL)
+            gl.Enable(_GL.POLYGON_OFFSET_FILL)
             gl.PolygonOffset(*OCCLUSION_DEPTH_OFFSET)
-            gl.Enable(_GL_CULL_FACE)
-            gl.CullFace(_GL_BACK)
-            gl.FrontFace(_GL_CCW)
+            gl.Enable(_GL.CULL_FACE)
+            gl.CullFace(_GL.BACK)
+            gl.FrontFace(_GL.CCW)
             self._mark = self._mark % 255 + 1
-            clear = _GL_STENCIL_BUFFER_BIT if self._mark == 1 else 0  # marks of earlier passes differ from this one
+            clear = _GL.STENCIL_BUFFER_BIT if self._mark == 1 else 0  # marks of earlier passes differ from this one
             if colours:
                 gl.ColorMask(1, 1, 1, 1)
                 gl.ClearColor(0.0, 0.0, 0.0, 0.0)
-                clear |= _GL_COLOR_BUFFER_BIT
+                clear |= _GL.COLOR_BUFFER_BIT
             else:
                 gl.ColorMask(0, 0, 0, 0)
             gl.Clear(clear)
-            gl.Enable(_GL_STENCIL_TEST)
-            gl.StencilFunc(_GL_NOTEQUAL, self._mark, 0xFF)  # a pixel no stand-in has passed at yet ...
-            gl.StencilOp(_GL_KEEP, _GL_KEEP, _GL_REPLACE)  # ... is taken by the first that does
-            gl.MatrixMode(_GL_MODELVIEW)  # MuJoCo's view of the frame's camera, left loaded
-            gl.BindBuffer(_GL_ARRAY_BUFFER, int(self._buffer[0]))
-            gl.EnableClientState(_GL_VERTEX_ARRAY)
-            gl.VertexPointer(3, _GL_FLOAT, 0, None)
+            gl.Enable(_GL.STENCIL_TEST)
+            gl.StencilFunc(_GL.NOTEQUAL, self._mark, 0xFF)  # a pixel no stand-in has passed at yet ...
+            gl.StencilOp(_GL.KEEP, _GL.KEEP, _GL.REPLACE)  # ... is taken by the first that does
+            gl.MatrixMode(_GL.MODELVIEW)  # MuJoCo's view of the frame's camera, left loaded
+            gl.BindBuffer(_GL.ARRAY_BUFFER, int(self._buffer[0]))
+            gl.EnableClientState(_GL.VERTEX_ARRAY)
+            gl.VertexPointer(3, _GL.FLOAT, 0, None)
             for k, g in enumerate(drawn.tolist()):
                 if colours:
                     gl.Color3ub((k + 1) & 0xFF, (k + 1) >> 8, 0)
                 else:
-                    gl.BeginQuery(_GL_SAMPLES_PASSED, self._query_ids[k])
+                    gl.BeginQuery(_GL.SAMPLES_PASSED, self._query_ids[k])
                 first, count, fixed = self.ranges[g]
                 if fixed:
-                    gl.DrawArrays(_GL_TRIANGLES, first, count)
+                    gl.DrawArrays(_GL.TRIANGLES, first, count)
                 else:
                     pose = np.eye(4, dtype=np.float32)  # column-major: the transposed rotation, then the position
                     pose[:3, :3] = data.geom_xmat[g].reshape(3, 3).T
                     pose[3, :3] = data.geom_xpos[g]
                     gl.PushMatrix()
                     gl.MultMatrixf(pose.ctypes.data)
-                    gl.DrawArrays(_GL_TRIANGLES, first, count)
+                    gl.DrawArrays(_GL.TRIANGLES, first, count)
                     gl.PopMatrix()
                 if not colours:
-                    gl.EndQuery(_GL_SAMPLES_PASSED)
-            gl.BindBuffer(_GL_ARRAY_BUFFER, 0)
+                    gl.EndQuery(_GL.SAMPLES_PASSED)
+            gl.BindBuffer(_GL.ARRAY_BUFFER, 0)
         finally:
             gl.PopClientAttrib()
             gl.PopAttrib()
@@ -582,9 +584,9 @@ class OcclusionPass:
 
         gl = GLCalls()
         gl.GenBuffers(1, self._buffer.ctypes.data)
-        gl.BindBuffer(_GL_ARRAY_BUFFER, int(self._buffer[0]))
-        gl.BufferData(_GL_ARRAY_BUFFER, self._vertices.nbytes, self._vertices.ctypes.data, _GL_STATIC_DRAW)
-        gl.BindBuffer(_GL_ARRAY_BUFFER, 0)
+        gl.BindBuffer(_GL.ARRAY_BUFFER, int(self._buffer[0]))
+        gl.BufferData(_GL.ARRAY_BUFFER, self._vertices.nbytes, self._vertices.ctypes.data, _GL.STATIC_DRAW)
+        gl.BindBuffer(_GL.ARRAY_BUFFER, 0)
         gl.GenQueries(len(self._queries), self._queries.ctypes.data)
         self._query_ids = self._queries.tolist()
         self._mark = 0  # a new render context's stencil holds anything: its first pass clears it
