@@ -47,7 +47,7 @@ class GLCalls:
         "glPolygonOffset": "ff", "glCullFace": "u", "glFrontFace": "u", "glStencilFunc": "uiu",
         "glStencilOp": "uuu", "glClearStencil": "i", "glClearColor": "ffff", "glClear": "u", "glColor3ub": "bbb",
         "glBindBuffer": "uu", "glBufferData": "uspu", "glGenBuffers": "ip", "glDeleteBuffers": "ip",
-        "glEnableClientState": "u", "glVertexPointer": "iuip", "glDrawArrays": "uii",
+        "glEnableClientState": "u", "glVertexPointer": "iuip", "glDrawElements": "uiup",
         "glMatrixMode": "u", "glPushMatrix": "", "glPopMatrix": "", "glMultMatrixf": "p",
         "glGenQueries": "ip", "glDeleteQueries": "ip", "glBeginQuery": "uu", "glEndQuery": "u",
         "glGetQueryObjectuiv": "uup",

@@ -421,10 +421,10 @@ class StandInPass:
 # the calls themselves: sim.gl.GLCalls)
 _GL = SimpleNamespace(**{name: int(getattr(GL, f"GL_{name}")) for name in (
     "ARRAY_BUFFER", "BACK", "BLEND", "CCW", "CLIENT_VERTEX_ARRAY_BIT", "COLOR_BUFFER_BIT", "CULL_FACE",
-    "CURRENT_BIT", "DEPTH_BUFFER_BIT", "DITHER", "ENABLE_BIT", "FLOAT", "FOG", "GEQUAL", "KEEP", "LIGHTING",
-    "MODELVIEW", "NOTEQUAL", "POLYGON_BIT", "POLYGON_OFFSET_FILL", "QUERY_RESULT", "REPLACE", "SAMPLES_PASSED",
-    "STATIC_DRAW", "STENCIL_BUFFER_BIT", "STENCIL_TEST", "TEXTURE_2D", "TRANSFORM_BIT", "TRIANGLES",
-    "VERTEX_ARRAY",
+    "CURRENT_BIT", "DEPTH_BUFFER_BIT", "DITHER", "ELEMENT_ARRAY_BUFFER", "ENABLE_BIT", "FLOAT", "FOG", "GEQUAL",
+    "KEEP", "LIGHTING", "MODELVIEW", "NOTEQUAL", "POLYGON_BIT", "POLYGON_OFFSET_FILL", "QUERY_RESULT", "REPLACE",
+    "SAMPLES_PASSED", "STATIC_DRAW", "STENCIL_BUFFER_BIT", "STENCIL_TEST", "TEXTURE_2D", "TRANSFORM_BIT",
+    "TRIANGLES", "UNSIGNED_INT", "VERTEX_ARRAY",
 )})
 # how much nearer than the frame's own surfaces a stand-in is drawn (glPolygonOffset: a share of the polygon's
 # depth slope and units of depth resolution; MuJoCo's depth is reversed, nearer is larger): its triangles are the
@@ -462,14 +462,14 @@ class OcclusionPass:
     def __init__(self, model: mujoco.MjModel, geom_label: np.ndarray) -> None:
         self.geom_label = geom_label
         stand_ins = np.flatnonzero((model.geom_group == STAND_IN_GROUP) & (geom_label[:model.ngeom] >= 0))
-        self.labelled = np.zeros(model.ngeom, dtype=bool)
-        self.labelled[stand_ins] = True
+        self._last_first = stand_ins[::-1].copy()  # the drawing order, of those in view
         data = mujoco.MjData(model)
         mujoco.mj_kinematics(model, data)
         moving = _moving_bodies(model)
-        # stand-in geom -> (its first vertex in the buffer, its vertices, stored in the world's frame?)
+        # stand-in geom -> (its first index in the index buffer, its indices, stored in the world's frame?); each
+        # mesh's own vertices once, its triangles as indices: llvmpipe shades a shared vertex once per draw
         self.ranges: dict[int, tuple[int, int, bool]] = {}
-        triangles, start = [], 0
+        vertices, indices, first_vertex, first_index = [], [], 0, 0
         for g in stand_ins.tolist():
             mesh = model.geom_dataid[g]
             verts = model.mesh_vert[model.mesh_vertadr[mesh]:model.mesh_vertadr[mesh] + model.mesh_vertnum[mesh]]
@@ -478,13 +478,18 @@ class OcclusionPass:
             fixed = not moving[model.geom_bodyid[g]]
             if fixed:
                 verts = verts @ data.geom_xmat[g].reshape(3, 3).T + data.geom_xpos[g]
-            triangles.append(verts[faces.ravel()])
-            self.ranges[g] = (start, len(triangles[-1]), fixed)
-            start += len(triangles[-1])
-        self._vertices = np.ascontiguousarray(np.concatenate(triangles), dtype=np.float32)
+            vertices.append(verts)
+            indices.append(faces.ravel() + first_vertex)
+            self.ranges[g] = (first_index, faces.size, fixed)
+            first_vertex, first_index = first_vertex + len(verts), first_index + faces.size
+        self._vertices = np.ascontiguousarray(np.concatenate(vertices), dtype=np.float32)
+        self._indices = np.ascontiguousarray(np.concatenate(indices), dtype=np.uint32)
         self._results = np.zeros(len(stand_ins), dtype=np.uint32)
+        self._results_at = self._results.ctypes.data  # addresses read once: ndarray.ctypes costs microseconds
+        self._pose = np.eye(4, dtype=np.float32)  # a moving stand-in's pose, column-major, filled in place
+        self._pose_at = self._pose.ctypes.data
         self._gl = None  # the calls, vertex buffer and queries, made in the render context on first use
-        self._buffer = np.zeros(1, dtype=np.uint32)
+        self._buffers = np.zeros(2, dtype=np.uint32)  # vertices, indices
         self._queries = np.zeros(len(stand_ins), dtype=np.uint32)
         self._query_ids: list[int] = []  # the same, as Python ints for the calls
         # the stencil value a pass marks the pixels it takes with: 1..255 in turn, the buffer cleared before 1, since
@@ -497,7 +502,7 @@ class OcclusionPass:
         counts = np.zeros(n_labels)
         if len(drawn):
             self._draw(data, drawn, colours=False)
-            result, at = self._gl.GetQueryObjectuiv, self._results.ctypes.data
+            result, at = self._gl.GetQueryObjectuiv, self._results_at
             for k, query in enumerate(self._query_ids[:len(drawn)]):  # the first waits for the draws
                 result(query, _GL.QUERY_RESULT, at + 4 * k)
             counts[self.geom_label[drawn]] = self._results[:len(drawn)]
@@ -517,7 +522,7 @@ class OcclusionPass:
     def _in_drawing_order(self, in_view: np.ndarray) -> np.ndarray:
         """The stand-ins in view, last geom first: the first to pass at a pixel takes it, so where two coincide
         (two people on one spot) the later geom wins, as it does in MuJoCo's segmentation pass."""
-        return np.flatnonzero(in_view & self.labelled)[::-1]
+        return self._last_first[in_view[self._last_first]]
 
     def _draw(self, data: mujoco.MjData, drawn: np.ndarray, colours: bool) -> None:
         """Draw the stand-ins `drawn` over the frame's depth buffer, each in an occlusion query or in the colour of
@@ -552,9 +557,12 @@ class OcclusionPass:
             gl.StencilFunc(_GL.NOTEQUAL, self._mark, 0xFF)  # a pixel no stand-in has passed at yet ...
             gl.StencilOp(_GL.KEEP, _GL.KEEP, _GL.REPLACE)  # ... is taken by the first that does
             gl.MatrixMode(_GL.MODELVIEW)  # MuJoCo's view of the frame's camera, left loaded
-            gl.BindBuffer(_GL.ARRAY_BUFFER, int(self._buffer[0]))
+            vertices, indices = self._buffers.tolist()
+            gl.BindBuffer(_GL.ARRAY_BUFFER, vertices)
+            gl.BindBuffer(_GL.ELEMENT_ARRAY_BUFFER, indices)
             gl.EnableClientState(_GL.VERTEX_ARRAY)
             gl.VertexPointer(3, _GL.FLOAT, 0, None)
+            pose, pose_at = self._pose, self._pose_at
             for k, g in enumerate(drawn.tolist()):
                 if colours:
                     gl.Color3ub((k + 1) & 0xFF, (k + 1) >> 8, 0)
@@ -562,17 +570,17 @@ class OcclusionPass:
                     gl.BeginQuery(_GL.SAMPLES_PASSED, self._query_ids[k])
                 first, count, fixed = self.ranges[g]
                 if fixed:
-                    gl.DrawArrays(_GL.TRIANGLES, first, count)
+                    gl.DrawElements(_GL.TRIANGLES, count, _GL.UNSIGNED_INT, 4 * first)
                 else:
-                    pose = np.eye(4, dtype=np.float32)  # column-major: the transposed rotation, then the position
-                    pose[:3, :3] = data.geom_xmat[g].reshape(3, 3).T
+                    pose[:3, :3] = data.geom_xmat[g].reshape(3, 3).T  # the transposed rotation, then the position
                     pose[3, :3] = data.geom_xpos[g]
                     gl.PushMatrix()
-                    gl.MultMatrixf(pose.ctypes.data)
-                    gl.DrawArrays(_GL.TRIANGLES, first, count)
+                    gl.MultMatrixf(pose_at)
+                    gl.DrawElements(_GL.TRIANGLES, count, _GL.UNSIGNED_INT, 4 * first)
                     gl.PopMatrix()
                 if not colours:
                     gl.EndQuery(_GL.SAMPLES_PASSED)
+            gl.BindBuffer(_GL.ELEMENT_ARRAY_BUFFER, 0)
             gl.BindBuffer(_GL.ARRAY_BUFFER, 0)
         finally:
             gl.PopClientAttrib()
@@ -583,10 +591,12 @@ class OcclusionPass:
         from sim.gl import GLCalls
 
         gl = GLCalls()
-        gl.GenBuffers(1, self._buffer.ctypes.data)
-        gl.BindBuffer(_GL.ARRAY_BUFFER, int(self._buffer[0]))
-        gl.BufferData(_GL.ARRAY_BUFFER, self._vertices.nbytes, self._vertices.ctypes.data, _GL.STATIC_DRAW)
-        gl.BindBuffer(_GL.ARRAY_BUFFER, 0)
+        gl.GenBuffers(2, self._buffers.ctypes.data)
+        for target, buffer, array in ((_GL.ARRAY_BUFFER, self._buffers[0], self._vertices),
+                                      (_GL.ELEMENT_ARRAY_BUFFER, self._buffers[1], self._indices)):
+            gl.BindBuffer(target, int(buffer))
+            gl.BufferData(target, array.nbytes, array.ctypes.data, _GL.STATIC_DRAW)
+            gl.BindBuffer(target, 0)
         gl.GenQueries(len(self._queries), self._queries.ctypes.data)
         self._query_ids = self._queries.tolist()
         self._mark = 0  # a new render context's stencil holds anything: its first pass clears it
@@ -595,6 +605,6 @@ class OcclusionPass:
     def free(self) -> None:
         """Delete the vertex buffer and the queries (the render context current)."""
         if self._gl is not None:
-            self._gl.DeleteBuffers(1, self._buffer.ctypes.data)
+            self._gl.DeleteBuffers(2, self._buffers.ctypes.data)
             self._gl.DeleteQueries(len(self._queries), self._queries.ctypes.data)
             self._gl = None
