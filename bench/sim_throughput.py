@@ -1,17 +1,21 @@
-"""Simulator throughput: raw RGB rendering against cheap visibility and the expert rollout, in one run, one process.
+"""Simulator throughput: the expert rollout against raw RGB rendering of its own frames, in one run, one process.
 
 1. Raw render rates at --resolution on one built apartment, the camera moving along expert poses (the poses the
-   rollouts visit, so the frames have the same content as a dataset's): RGB only (measured before the rollouts
-   and again after them, pooled); RGB + the cheap visibility pass the rollouts use (`sim.visibility`, default
-   `occlusion`), reduced to pixel fractions as a rollout's `World.sense` does; RGB + full-resolution
-   segmentation, the same way.
+   rollouts visit, so the frames have the same content as a dataset's): RGB only; RGB + the cheap visibility pass
+   the rollouts use (`sim.visibility`, default `occlusion`), reduced to pixel fractions as a rollout's
+   `World.sense` does; RGB + full-resolution segmentation, the same way. The three take turns, 20 frames at a time.
 2. Expert-rollout steps/s: `sim.rollout.rollout_episodes` for --episodes episodes of every task (16: a unit of the
    full recipe), timed end to end (scene build, episode specs, planning, rendering, visibility, facts); the four
    calls share one scene build, as a build's units of one apartment do in one worker.
+3. Beside the rollouts, episode by episode (`FrameReplay`): each finished episode's own frames rendered again, RGB
+   only, in a scene of its own (the robot's poses, the people where they stood: the frames a dataset stores, each
+   checked to be the same bytes), and as many frames along the expert camera poses of 1 without people.
 
-Rates are also given per CPU-second of this process, which other load on a shared machine barely moves. Prints a
-table, then as its last line a JSON object with the rates and rollout / raw RGB (target >= 0.65: everything a
-rollout does beyond its RGB frame costs under about half a frame), plus machine info.
+The targets compare the rollout with 3, which share the machine's state with it: on a shared VM whose speed swings
+by up to 2x for seconds at a time, rates measured a minute apart differ by more than the effects measured. Rates
+are per CPU-second of this process. Prints a table, then as its last line a JSON object with the rates and rollout
+/ raw RGB of its own frames (target >= 0.65: everything a rollout does beyond its RGB frame costs under about half a
+frame), the same against the camera-pose frames, plus machine info.
 
     python bench/sim_throughput.py [--frames 400] [--episodes 16] [--resolution 224] [--seed 0]
                                    [--explore-share 0] [--visibility occlusion]
@@ -26,19 +30,32 @@ import os
 import platform
 import sys
 import time
+from collections.abc import Callable, Iterable, Iterator
 from pathlib import Path
+
+import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import sim  # noqa: E402, F401  (first: picks the headless GL backend before MuJoCo loads)
-from sim.records import TASKS, Pose  # noqa: E402
-from sim.rollout import RolloutConfig, Scene, make_specs, plan_goal_poses, rollout_episodes  # noqa: E402
+from sim.records import TASKS, Episode, Pose  # noqa: E402
+from sim.rollout import (  # noqa: E402
+    RolloutConfig,
+    Scene,
+    make_specs,
+    place_people,
+    plan_goal_poses,
+    rollout_episodes,
+    stage_people,
+)
+from sim.tasks import EpisodeSpec  # noqa: E402
 from sim.visibility import VisibilityConfig  # noqa: E402
 from sim.world import World  # noqa: E402
 
 FULL_SEGMENTATION = VisibilityConfig("segmentation", None)
 
 TARGET_RATIO = 0.65
+CHUNK = 20  # frames each raw setting renders before the next takes its turn
 
 
 def _positive(text: str) -> int:
@@ -86,36 +103,103 @@ def camera_poses(scene: Scene, cfg: RolloutConfig, seed: int, want: int) -> list
     return poses
 
 
-def render_fps(scene: Scene, poses: list[Pose], frames: int, visibility: bool,
-               world: World | None = None) -> tuple[float, float, float]:
-    """(frames/s, wall seconds, CPU seconds) of `frames` renders cycling through `poses`, after a warm-up; with
-    `visibility`, each frame's pixel fractions too, as a rollout senses them."""
-    world = world or scene.world
-    frame = world.sense if visibility else lambda pose: world.render(pose, segmentation=False)
-    for pose in poses[:10]:  # the GL context and first uploads are made here, outside the timing
-        frame(pose)
-    start, cpu = time.perf_counter(), time.process_time()
-    for k in range(frames):
-        frame(poses[k % len(poses)])
-    seconds = time.perf_counter() - start
-    return frames / seconds, seconds, time.process_time() - cpu
+def render_rates(renders: dict[str, Callable[[Pose], object]], poses: list[Pose], frames: int
+                 ) -> dict[str, tuple[float, float]]:
+    """(wall, CPU) seconds of `frames` frames of each of `renders`, cycling through `poses`, the settings taking
+    turns CHUNK frames at a time (the first of each turn rotating) after a warm-up, so drift hits them alike."""
+    for render in renders.values():
+        for pose in poses[:10]:  # the GL contexts and first uploads are made here, outside the timing
+            render(pose)
+    names = list(renders)
+    spent = {name: [0.0, 0.0] for name in names}
+    for turn, first in enumerate(range(0, frames, CHUNK)):
+        for name in names[turn % len(names):] + names[:turn % len(names)]:
+            render = renders[name]
+            start, cpu = time.perf_counter(), time.process_time()
+            for k in range(first, min(first + CHUNK, frames)):
+                render(poses[k % len(poses)])
+            spent[name][0] += time.perf_counter() - start
+            spent[name][1] += time.process_time() - cpu
+    return {name: (wall, cpu) for name, (wall, cpu) in spent.items()}
 
 
-def rollout_rate(seed: int, episodes: int, cfg: RolloutConfig) -> tuple[float, int, int, float, float, dict]:
-    """Steps/s over every task's expert episodes, timed from the first scene build to the last step."""
+class FrameReplay:
+    """Raw RGB rendering timed beside expert rollouts, one finished episode at a time, in scenes of its own.
+
+    `after(episode)` renders the episode's own frames again, RGB only (its robot poses, its people where they were
+    at each step: the frames a dataset stores, checked to be the same bytes), then as many frames along `poses`
+    with nobody in view. Built from the same seeds, a scene of its own makes the same specs and frames.
+    """
+
+    def __init__(self, world: World, poses: list[Pose]) -> None:
+        self.poses_world, self.poses = world, poses
+        self._specs: dict[str, tuple[World, EpisodeSpec]] = {}
+        self._next_pose = 0
+        self.restart()
+
+    def add(self, world: World, specs: Iterable[EpisodeSpec]) -> None:
+        """The specs of episodes to come (made in `world`'s scene, outside any timing)."""
+        self._specs.update((spec.episode_id, (world, spec)) for spec in specs)
+
+    def after(self, episode: Episode) -> float:
+        """Replay `episode`; returns all the CPU seconds this took, for the caller to leave out of its own."""
+        spent = time.process_time()
+        world, spec = self._specs[episode.episode_id]
+        stage_people(world, spec)
+        frames = []
+        cpu = time.process_time()
+        for k, step in enumerate(episode.steps):
+            place_people(world, spec, k)
+            frames.append(world.render(step.pose, segmentation=False)[0])
+        self.own_cpu += time.process_time() - cpu
+        self.own_frames += len(frames)
+        if not all(np.array_equal(frame, step.rgb) for frame, step in zip(frames, episode.steps, strict=True)):
+            sys.exit(f"the replay of {episode.episode_id} rendered other frames than its rollout")
+        self.poses_world.park_everyone()
+        cpu = time.process_time()
+        for _ in episode.steps:
+            self.poses_world.render(self.poses[self._next_pose % len(self.poses)], segmentation=False)
+            self._next_pose += 1
+        self.pose_cpu += time.process_time() - cpu
+        self.pose_frames += len(episode.steps)
+        return time.process_time() - spent
+
+    def restart(self) -> None:
+        """Zero the counts for a new measurement; the specs stay."""
+        self.own_frames = self.pose_frames = 0
+        self.own_cpu = self.pose_cpu = 0.0
+
+    def rates(self) -> dict[str, float]:
+        """Frames per CPU-second: the episodes' own frames, and those along the camera poses."""
+        return {"rgb_own_frames_fps": self.own_frames / self.own_cpu,
+                "rgb_camera_poses_fps": self.pose_frames / self.pose_cpu}
+
+
+def beside(episodes: Iterable[Episode], replay: FrameReplay, spent: list[float]) -> Iterator[Episode]:
+    """`episodes`, each replayed once its consumer asks for the next; the replays' CPU seconds add to spent[0]."""
+    for episode in episodes:
+        yield episode
+        spent[0] += replay.after(episode)
+
+
+def rollout_rate(seed: int, episodes: int, cfg: RolloutConfig, replay: FrameReplay
+                 ) -> tuple[int, int, float, float, dict]:
+    """(steps, episodes, wall s, CPU s, per task) of every task's expert episodes, timed from the first scene build
+    to the last step, the replays beside them left out."""
     steps = count = 0
     per_task: dict[str, dict] = {}
+    spent = [0.0]
     start, cpu = time.perf_counter(), time.process_time()
     for task in TASKS:
-        t0 = time.perf_counter()
+        t0, replayed = time.perf_counter(), spent[0]
         n = 0
-        for ep in rollout_episodes(seed, task, episodes, seed=seed, rollout=cfg):
+        for ep in beside(rollout_episodes(seed, task, episodes, seed=seed, rollout=cfg), replay, spent):
             n += len(ep.steps)
             count += 1
-        per_task[task] = {"steps": n, "seconds": round(time.perf_counter() - t0, 3)}
+        per_task[task] = {"steps": n, "seconds": round(time.perf_counter() - t0 - (spent[0] - replayed), 3)}
         steps += n
-    seconds = time.perf_counter() - start
-    return steps / seconds, steps, count, seconds, time.process_time() - cpu, per_task
+    # wall time less the replays' CPU time: they run on this core, so the two differ only by what waits
+    return steps, count, time.perf_counter() - start - spent[0], time.process_time() - cpu - spent[0], per_task
 
 
 def machine_info() -> dict:
@@ -141,57 +225,53 @@ def main(argv: list[str] | None = None) -> dict:
     args = parse_args(argv)
     cfg = args.rollout
     vis = cfg.visibility
-    scene = Scene.build(args.seed, rollout=cfg)
+    scene = Scene.build(args.seed, rollout=cfg)  # the raw renders, and the replays of the rollouts' frames
     full = World(scene.layout, cfg.camera, cfg.width, cfg.height, FULL_SEGMENTATION)
     try:
         poses = camera_poses(scene, cfg, args.seed, want=200)
-        renders = {"rgb_fps": render_fps(scene, poses, args.frames, visibility=False),
-                   "rgb_visibility_fps": render_fps(scene, poses, args.frames, visibility=True),
-                   "rgb_full_segmentation_fps": render_fps(scene, poses, args.frames, True, full)}
+        world = scene.world
+        renders = render_rates({"rgb_fps": lambda pose: world.render(pose, segmentation=False),
+                                "rgb_visibility_fps": world.sense, "rgb_full_segmentation_fps": full.sense},
+                               poses, args.frames)
+        replay = FrameReplay(world, poses)
+        for task in TASKS:
+            replay.add(world, make_specs(scene, task, args.episodes, args.seed, cfg))
+        steps, episodes, roll_s, roll_cpu, per_task = rollout_rate(args.seed, args.episodes, cfg, replay)
     finally:
         full.close()
         scene.close()
-    roll_sps, steps, episodes, roll_s, roll_cpu, per_task = rollout_rate(args.seed, args.episodes, cfg)
-    # raw RGB again after the rollouts, pooled with the first: a machine whose speed drifts during the run (a
-    # shared VM) then moves both sides of rollout / raw RGB alike, and the two halves show the drift
-    scene = Scene.build(args.seed, rollout=cfg)
-    try:
-        again = render_fps(scene, camera_poses(scene, cfg, args.seed, want=200), args.frames, visibility=False)
-    finally:
-        scene.close()
-    first = renders["rgb_fps"]
-    rgb_halves = (args.frames / first[2], args.frames / again[2])
-    renders["rgb_fps"] = (2 * args.frames / (first[1] + again[1]), first[1] + again[1], first[2] + again[2])
-    wall = {name: fps for name, (fps, _, _) in renders.items()} | {"rollout_steps_per_s": roll_sps}
-    # rates per CPU second: what one core does, less sensitive than wall time to other load on a shared machine
-    cpu = {name: args.frames / cpu_s for name, (_, _, cpu_s) in renders.items()}
-    cpu["rgb_fps"] = 2 * args.frames / renders["rgb_fps"][2]
+    wall = {name: args.frames / seconds for name, (seconds, _) in renders.items()}
+    cpu = {name: args.frames / cpu_s for name, (_, cpu_s) in renders.items()}
+    cpu |= replay.rates()
     cpu["rollout_steps_per_s"] = steps / roll_cpu
+    wall["rollout_steps_per_s"] = steps / roll_s
     ratios = {f"{name.removesuffix('_fps')}_vs_rgb": round(cpu[name] / cpu["rgb_fps"], 3)
               for name in ("rgb_visibility_fps", "rgb_full_segmentation_fps")}
-    ratios["rollout_vs_rgb"] = round(cpu["rollout_steps_per_s"] / cpu["rgb_fps"], 3)
-    ratios["rollout_vs_rgb_wall"] = round(roll_sps / wall["rgb_fps"], 3)
+    ratios["rollout_vs_rgb"] = round(cpu["rollout_steps_per_s"] / cpu["rgb_own_frames_fps"], 3)
+    ratios["rollout_vs_rgb_camera_poses"] = round(cpu["rollout_steps_per_s"] / cpu["rgb_camera_poses_fps"], 3)
     res = f"{cfg.width}x{cfg.height}"
-    names = {"rgb_fps": f"raw RGB ({rgb_halves[0]:.0f} before, {rgb_halves[1]:.0f} after)",
-             "rgb_visibility_fps": f"RGB + visibility ({vis.method} {vis.resolution or 'full'})",
-             "rgb_full_segmentation_fps": "RGB + full-res segmentation"}
-    rows = [(names[k], f"{args.frames * (2 if k == 'rgb_fps' else 1)} frames", renders[k][1], wall[k], cpu[k],
-             "frames/s") for k in renders]
-    rows.append((f"expert rollout, {episodes} episodes", f"{steps} steps", roll_s, roll_sps,
-                 cpu["rollout_steps_per_s"], "steps/s"))
+    rows = [("raw RGB", f"{args.frames} frames", cpu["rgb_fps"], "frames/s"),
+            (f"RGB + visibility ({vis.method} {vis.resolution or 'full'})", f"{args.frames} frames",
+             cpu["rgb_visibility_fps"], "frames/s"),
+            ("RGB + full-res segmentation", f"{args.frames} frames", cpu["rgb_full_segmentation_fps"], "frames/s"),
+            (f"expert rollout, {episodes} episodes", f"{steps} steps", cpu["rollout_steps_per_s"], "steps/s"),
+            ("  beside it: raw RGB of its own frames", f"{replay.own_frames} frames", cpu["rgb_own_frames_fps"],
+             "frames/s"),
+            ("  beside it: raw RGB, camera poses", f"{replay.pose_frames} frames", cpu["rgb_camera_poses_fps"],
+             "frames/s")]
     print(f"sim throughput: apartment {args.seed} ({len(scene.layout.rooms)} rooms, "
           f"{len(scene.layout.instances)} objects), camera {cfg.camera}, {res}, "
           f"{len(poses)} expert camera poses")
-    print(f"{'measurement':<38}{'work':>14}{'seconds':>10}{'rate':>10}{'per CPU s':>11}  unit")
-    for name, work, secs, rate, cpu_rate, unit in rows:
-        print(f"{name:<38}{work:>14}{secs:>10.2f}{rate:>10.1f}{cpu_rate:>11.1f}  {unit}")
+    print(f"{'measurement':<42}{'work':>14}{'per CPU s':>11}  unit")
+    for name, work, cpu_rate, unit in rows:
+        print(f"{name:<42}{work:>14}{cpu_rate:>11.1f}  {unit}")
     for task, t in per_task.items():
         rate = t["steps"] / t["seconds"] if t["seconds"] else math.nan
-        print(f"  {task:<36}{t['steps']:>8} steps{t['seconds']:>10.2f}{rate:>10.1f}  steps/s")
+        print(f"  {task:<40}{t['steps']:>8} steps{rate:>11.1f}  steps/s (wall)")
     verdict = "meets" if ratios["rollout_vs_rgb"] >= TARGET_RATIO else "MISSES"
-    print(f"rollout / raw RGB = {ratios['rollout_vs_rgb']:.2f} per CPU second ({verdict} the {TARGET_RATIO} "
-          f"target; {ratios['rollout_vs_rgb_wall']:.2f} wall); RGB + visibility / RGB = "
-          f"{ratios['rgb_visibility_vs_rgb']:.2f}; RGB + full segmentation / RGB = "
+    print(f"rollout / raw RGB of its own frames = {ratios['rollout_vs_rgb']:.2f} per CPU second ({verdict} the "
+          f"{TARGET_RATIO} target); against camera-pose frames {ratios['rollout_vs_rgb_camera_poses']:.2f}; "
+          f"RGB + visibility / RGB = {ratios['rgb_visibility_vs_rgb']:.2f}; RGB + full segmentation / RGB = "
           f"{ratios['rgb_full_segmentation_vs_rgb']:.2f}")
     result = {
         "resolution": res, "camera": cfg.camera, "seed": args.seed, "frames": args.frames,
@@ -199,7 +279,7 @@ def main(argv: list[str] | None = None) -> dict:
         **{k: round(v, 1) for k, v in wall.items()}, **ratios, "target_ratio": TARGET_RATIO,
         "rollout_steps": steps, "rollout_episodes": episodes, "rollout_seconds": round(roll_s, 3),
         "rollout_per_task": per_task, "per_cpu_second": {k: round(v, 1) for k, v in cpu.items()},
-        "rgb_fps_per_cpu_s_before_after": [round(r, 1) for r in rgb_halves], "machine": machine_info(),
+        "machine": machine_info(),
     }
     print(json.dumps(result))
     return result

@@ -35,17 +35,20 @@ def test_visibility_agreement_compares_candidates_with_full_resolution_segmentat
 
 
 def test_sim_throughput_reports_rgb_visibility_and_rollout_rates():
+    # the bench exits non-zero if a replayed frame differs from its rollout's: the replay renders the same frames
     out = _last_json("bench/sim_throughput.py", "--frames", "20", "--episodes", "1", "--resolution", "64")
     assert out["visibility"] == {"method": "occlusion", "resolution": None}
     rates = out["per_cpu_second"]
     assert rates["rgb_fps"] > 0 and rates["rgb_visibility_fps"] > 0 and rates["rollout_steps_per_s"] > 0
-    assert 0 < out["rollout_vs_rgb"] < 5 and out["rollout_steps"] > 0
+    assert rates["rgb_own_frames_fps"] > 0 and rates["rgb_camera_poses_fps"] > 0
+    assert 0 < out["rollout_vs_rgb"] < 5 and 0 < out["rollout_vs_rgb_camera_poses"] < 5 and out["rollout_steps"] > 0
 
 
 def test_pipeline_throughput_builds_real_units_beside_raw_rgb():
     out = _last_json("bench/pipeline_throughput.py", "--recipe", "manifests/mini.yaml", "--frames", "20")
     assert out["steps"] > 0 and out["units"] >= 1
     assert out["per_cpu_second"]["build_steps_per_s"] > 0 and 0 < out["build_vs_rgb"] < 5
+    assert 0 < out["rollout_vs_rgb"] < 5 and 0 < out["build_vs_rgb_camera_poses"] < 5
 
 
 @pytest.mark.parametrize("args", [["bench/visibility_pass_cost.py", "--scenes", "0"],
