@@ -11,6 +11,7 @@ from pathlib import Path
 import pytest
 
 REPO = Path(__file__).resolve().parent.parent
+sys.path.insert(0, str(REPO / "bench"))
 
 
 def _last_json(*args: str) -> dict:
@@ -42,6 +43,29 @@ def test_sim_throughput_reports_rgb_visibility_and_rollout_rates():
     assert rates["rgb_fps"] > 0 and rates["rgb_visibility_fps"] > 0 and rates["rollout_steps_per_s"] > 0
     assert rates["rgb_own_frames_fps"] > 0 and rates["rgb_camera_poses_fps"] > 0
     assert 0 < out["rollout_vs_rgb"] < 5 and 0 < out["rollout_vs_rgb_camera_poses"] < 5 and out["rollout_steps"] > 0
+
+
+def test_frame_replay_renders_an_episodes_own_frames_and_stops_on_any_other():
+    """The replay both ratio benches compare with renders the very frames a rollout stored, its people placed step
+    by step, and a replay that drew anything else stops the bench instead of timing other frames."""
+    from sim_throughput import FrameReplay
+
+    from sim.rollout import RolloutConfig, Scene, make_specs, release_scenes, rollout_episodes
+
+    cfg = RolloutConfig(width=64, height=64)
+    episode = list(rollout_episodes(3, "track", 1, seed=0, rollout=cfg))[0]
+    release_scenes()
+    scene = Scene.build(3, rollout=cfg)
+    try:
+        replay = FrameReplay(scene.world, [episode.start])
+        replay.add(scene.world, make_specs(scene, "track", 1, 0, cfg))
+        assert replay.after(episode) > 0 and episode.info["people"]
+        assert replay.own_frames == replay.pose_frames == len(episode.steps) > 1
+        episode.steps[-1].rgb[0, 0, 0] ^= 1
+        with pytest.raises(SystemExit, match="other frames"):
+            replay.after(episode)
+    finally:
+        scene.close()
 
 
 def test_pipeline_throughput_builds_real_units_beside_raw_rgb():
