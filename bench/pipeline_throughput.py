@@ -11,7 +11,8 @@ seconds at a time). Rates are steps (frames) per CPU-second of this process.
 
 Prints a table, then on its last line JSON: the rates, build / rollout, build / raw RGB of its own frames (target
 >= 0.5), rollout / raw RGB, the same against the camera-pose frames, where the build's unit time goes by stage,
-assembly rate, bytes per step, peak RSS.
+assembly rate, bytes per step, peak RSS (of this process, the replays' scenes included: `bench/scaling.py` gives a
+worker's).
 
     python bench/pipeline_throughput.py [--recipe manifests/nav-adacot-2.9m.yaml] [--scenes 1] [--frames 400]
 """
