@@ -38,7 +38,7 @@ from sim_throughput import FrameReplay, beside, camera_poses
 from navdata.build import build
 from navdata.plan import plan_units
 from navdata.recipe import load_recipe
-from navdata.execution.units import SIM_ROLLOUTS, rollout_config, scene_config, sim_episodes
+from navdata.execution.units import SIM_ROLLOUTS, rollout_config, sim_episodes
 from sim.rollout import Scene, make_specs, release_scenes
 
 recipe_path, scenes, frames, out = sys.argv[1], int(sys.argv[2]), int(sys.argv[3]), Path(sys.argv[4])
@@ -49,14 +49,14 @@ units = plan_units(recipe)
 cfg = rollout_config(recipe)
 # the replays' scenes and the units' specs, made before anything is timed
 seeds = dict.fromkeys(u.scene_seed for u in units)
-replay_scenes = {seed: Scene.build(seed, scene_config(recipe), cfg) for seed in seeds}
+replay_scenes = {seed: Scene.build(seed, recipe.scenes.to_scene_config(), cfg) for seed in seeds}
 first = replay_scenes[units[0].scene_seed]
 replay = FrameReplay(first.world, camera_poses(first, cfg, 0, want=200))
 for u in units:
     replay.add(replay_scenes[u.scene_seed].world,
                make_specs(replay_scenes[u.scene_seed], u.task, u.count, u.seed, cfg, u.task_split))
-for pose in replay.poses[:frames]:  # the GL contexts and first uploads, outside the timing
-    first.world.render(pose, segmentation=False)
+for k in range(frames):  # the GL contexts, first uploads and shader variants, outside the timing
+    first.world.render(replay.poses[k % len(replay.poses)], segmentation=False)
 
 spent = [0.0]
 cpu = time.process_time()

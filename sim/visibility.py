@@ -462,7 +462,7 @@ class OcclusionPass:
     def __init__(self, model: mujoco.MjModel, geom_label: np.ndarray) -> None:
         self.geom_label = geom_label
         stand_ins = np.flatnonzero((model.geom_group == STAND_IN_GROUP) & (geom_label[:model.ngeom] >= 0))
-        self._last_first = stand_ins[::-1].copy()  # the drawing order, of those in view
+        self._drawing_order = stand_ins[::-1].copy()  # last geom first (`_in_drawing_order`)
         data = mujoco.MjData(model)
         mujoco.mj_kinematics(model, data)
         moving = _moving_bodies(model)
@@ -488,8 +488,9 @@ class OcclusionPass:
         self._results_at = self._results.ctypes.data  # addresses read once: ndarray.ctypes costs microseconds
         self._pose = np.eye(4, dtype=np.float32)  # a moving stand-in's pose, column-major, filled in place
         self._pose_at = self._pose.ctypes.data
-        self._gl = None  # the calls, vertex buffer and queries, made in the render context on first use
+        self._gl = None  # the calls, buffers and queries, made in the render context on first use
         self._buffers = np.zeros(2, dtype=np.uint32)  # vertices, indices
+        self._buffer_ids: list[int] = []  # the same, as Python ints for the calls
         self._queries = np.zeros(len(stand_ins), dtype=np.uint32)
         self._query_ids: list[int] = []  # the same, as Python ints for the calls
         # the stencil value a pass marks the pixels it takes with: 1..255 in turn, the buffer cleared before 1, since
@@ -522,7 +523,7 @@ class OcclusionPass:
     def _in_drawing_order(self, in_view: np.ndarray) -> np.ndarray:
         """The stand-ins in view, last geom first: the first to pass at a pixel takes it, so where two coincide
         (two people on one spot) the later geom wins, as it does in MuJoCo's segmentation pass."""
-        return self._last_first[in_view[self._last_first]]
+        return self._drawing_order[in_view[self._drawing_order]]
 
     def _draw(self, data: mujoco.MjData, drawn: np.ndarray, colours: bool) -> None:
         """Draw the stand-ins `drawn` over the frame's depth buffer, each in an occlusion query or in the colour of
@@ -557,7 +558,7 @@ class OcclusionPass:
             gl.StencilFunc(_GL.NOTEQUAL, self._mark, 0xFF)  # a pixel no stand-in has passed at yet ...
             gl.StencilOp(_GL.KEEP, _GL.KEEP, _GL.REPLACE)  # ... is taken by the first that does
             gl.MatrixMode(_GL.MODELVIEW)  # MuJoCo's view of the frame's camera, left loaded
-            vertices, indices = self._buffers.tolist()
+            vertices, indices = self._buffer_ids
             gl.BindBuffer(_GL.ARRAY_BUFFER, vertices)
             gl.BindBuffer(_GL.ELEMENT_ARRAY_BUFFER, indices)
             gl.EnableClientState(_GL.VERTEX_ARRAY)
@@ -587,7 +588,7 @@ class OcclusionPass:
             gl.PopAttrib()
 
     def _upload(self) -> None:
-        """The vertex buffer and the queries, in the current GL context."""
+        """The vertex and index buffers and the queries, in the current GL context."""
         from sim.gl import GLCalls
 
         gl = GLCalls()
@@ -598,12 +599,12 @@ class OcclusionPass:
             gl.BufferData(target, array.nbytes, array.ctypes.data, _GL.STATIC_DRAW)
             gl.BindBuffer(target, 0)
         gl.GenQueries(len(self._queries), self._queries.ctypes.data)
-        self._query_ids = self._queries.tolist()
+        self._buffer_ids, self._query_ids = self._buffers.tolist(), self._queries.tolist()
         self._mark = 0  # a new render context's stencil holds anything: its first pass clears it
         self._gl = gl
 
     def free(self) -> None:
-        """Delete the vertex buffer and the queries (the render context current)."""
+        """Delete the buffers and the queries (the render context current)."""
         if self._gl is not None:
             self._gl.DeleteBuffers(2, self._buffers.ctypes.data)
             self._gl.DeleteQueries(len(self._queries), self._queries.ctypes.data)

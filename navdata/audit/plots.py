@@ -110,10 +110,9 @@ def bars(series: Sequence[dict[str, float]], xlabel: str, percent: bool = False,
 @lru_cache(maxsize=16)
 def layout_of(scene_seed: int, scenes: ScenesSpec):  # noqa: ANN201 (sim.layout.Layout, imported lazily)
     """The apartment of a scene seed, rebuilt as the build generated it (cached: maps and stop checks reuse it)."""
-    from sim.layout import SceneConfig, generate_layout
+    from sim.layout import generate_layout
 
-    return generate_layout(scene_seed, SceneConfig(scenes.min_rooms, scenes.max_rooms, scenes.room_min_size,
-                                                    scenes.room_max_size))
+    return generate_layout(scene_seed, scenes.to_scene_config())
 
 
 def trajectory_in_world(pose: dict[str, float], trajectory: Sequence[Sequence[float]]) -> np.ndarray:

@@ -15,7 +15,7 @@ from collections import Counter
 from collections.abc import Iterable, Iterator, Sequence
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Protocol, TypeVar
+from typing import Any, Protocol, TypeVar
 
 import pyarrow as pa
 import pyarrow.parquet as pq
@@ -30,9 +30,6 @@ from navdata.shards import EPISODE_SCHEMA, SPLITS, STEP_SCHEMA, episode_row, ste
 from navdata.stages import Labeling, StepExpansion, ThinkSelection
 from sim.config import RolloutConfig
 from sim.records import Episode
-
-if TYPE_CHECKING:
-    from sim.layout import SceneConfig
 
 T = TypeVar("T")
 # unit part files live until assembly copies their rows into the shards (zstd): lz4 writes and reads them about 4x
@@ -64,14 +61,6 @@ def rollout_config(recipe: Recipe) -> RolloutConfig:
     )
 
 
-def scene_config(recipe: Recipe) -> SceneConfig:
-    """The apartments the recipe asks the simulator for."""
-    from sim.layout import SceneConfig
-
-    scenes = recipe.scenes
-    return SceneConfig(scenes.min_rooms, scenes.max_rooms, scenes.room_min_size, scenes.room_max_size)
-
-
 def sim_episodes(recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
     """Expert rollouts from the MuJoCo simulator."""
     from sim.gl import RASTER_THREADS, configure
@@ -84,7 +73,7 @@ def sim_episodes(recipe: Recipe, unit: WorkUnit) -> Iterator[Episode]:
         unit.task,
         unit.count,
         seed=unit.seed,
-        scene=scene_config(recipe),
+        scene=recipe.scenes.to_scene_config(),
         rollout=rollout_config(recipe),
         task_split=unit.task_split,
         split=unit.split,
