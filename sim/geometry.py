@@ -39,13 +39,17 @@ def to_robot_frame(pose: Pose, points: np.ndarray) -> np.ndarray:
 
 
 def trajectory_labels(poses: Sequence[Pose], horizon: int) -> list[np.ndarray]:
-    """Per step, the next `horizon` poses in that step's robot frame, padded with the final pose."""
+    """Per step, the next `horizon` poses in that step's robot frame, padded with the final pose.
+
+    Every step at once, with the same arithmetic as `to_robot_frame` (each step's cosine and sine from `math`, as
+    there), so the labels are the same floats."""
     arr = np.array([p.as_tuple() for p in poses])
-    labels = []
-    for t, pose in enumerate(poses):
-        idx = np.minimum(np.arange(t + 1, t + 1 + horizon), len(poses) - 1)
-        labels.append(to_robot_frame(pose, arr[idx]))
-    return labels
+    ahead = arr[np.minimum(np.arange(len(poses))[:, None] + np.arange(1, 1 + horizon), len(poses) - 1)]
+    c = np.array([math.cos(p.yaw) for p in poses])[:, None]
+    s = np.array([math.sin(p.yaw) for p in poses])[:, None]
+    dx, dy = ahead[..., 0] - arr[:, :1], ahead[..., 1] - arr[:, 1:2]
+    theta = wrap(ahead[..., 2] - arr[:, 2:])
+    return list(np.stack([c * dx + s * dy, -s * dx + c * dy, theta], axis=2).astype(np.float32))
 
 
 def expert_manoeuvre(trajectory: np.ndarray, stop: bool) -> str:

@@ -299,21 +299,54 @@ def rasterize(rects: list[Rect], bounds: Rect, resolution: float = GRID_RESOLUTI
     w = int(round(bounds.width / resolution))
     grid = np.zeros((h, w), dtype=bool)
     for r in rects:
-        c0 = max(0, int(np.ceil((r.x0 - bounds.x0) / resolution - 0.5)))
-        c1 = min(w, int(np.floor((r.x1 - bounds.x0) / resolution - 0.5)) + 1)
-        r0 = max(0, int(np.ceil((r.y0 - bounds.y0) / resolution - 0.5)))
-        r1 = min(h, int(np.floor((r.y1 - bounds.y0) / resolution - 0.5)) + 1)
+        r0, r1, c0, c1 = _cell_span(r, bounds, resolution, grid.shape)
         grid[r0:r1, c0:c1] = True
     return grid
 
 
-def _connected(obstacles: np.ndarray, probes: list[tuple[int, int]]) -> bool:
+def _cell_span(r: Rect, bounds: Rect, resolution: float, shape: tuple[int, int]) -> tuple[int, int, int, int]:
+    """(first row, end row, first col, end col) of the cells whose centres lie inside `r`, clipped to the grid."""
+    c0 = max(0, int(np.ceil((r.x0 - bounds.x0) / resolution - 0.5)))
+    c1 = min(shape[1], int(np.floor((r.x1 - bounds.x0) / resolution - 0.5)) + 1)
+    r0 = max(0, int(np.ceil((r.y0 - bounds.y0) / resolution - 0.5)))
+    r1 = min(shape[0], int(np.floor((r.y1 - bounds.y0) / resolution - 0.5)) + 1)
+    return r0, r1, c0, c1
+
+
+class _Clearance:
+    """Metres from each cell to the nearest obstacle placed so far, exact up to the largest radius `_connected`
+    tests (beyond it a cell only ever reads as clear).
+
+    A footprint brings obstacles nearer only within that radius of itself, so trying one re-measures a window
+    around it instead of the whole grid (a full distance transform per try was most of a layout's cost)."""
+
+    REACH = max(PASSAGE_RADIUS, *ROBOT_RADII)
+
+    def __init__(self, obstacles: np.ndarray, bounds: Rect) -> None:
+        self.bounds = bounds
+        self.metres = ndimage.distance_transform_edt(~obstacles) * GRID_RESOLUTION
+
+    def with_footprint(self, fp: Rect) -> np.ndarray:
+        """The clearance once `fp` is an obstacle too (a new array)."""
+        metres = self.metres.copy()
+        h, w = metres.shape
+        r0, r1, c0, c1 = _cell_span(fp, self.bounds, GRID_RESOLUTION, (h, w))
+        if r0 < r1 and c0 < c1:
+            m = math.ceil(self.REACH / GRID_RESOLUTION) + 1
+            wr0, wr1, wc0, wc1 = max(0, r0 - m), min(h, r1 + m), max(0, c0 - m), min(w, c1 + m)
+            clear = np.ones((wr1 - wr0, wc1 - wc0), dtype=bool)
+            clear[r0 - wr0:r1 - wr0, c0 - wc0:c1 - wc0] = False
+            window = metres[wr0:wr1, wc0:wc1]
+            np.minimum(window, ndimage.distance_transform_edt(clear) * GRID_RESOLUTION, out=window)
+        return metres
+
+
+def _connected(clearance: np.ndarray, probes: list[tuple[int, int]]) -> bool:
     """True when every probe cell lies in one component of the space a PASSAGE_RADIUS disc fits in, and that
     space, as well as the space each of ROBOT_RADII fits in, is one 4-connected region (no cut-off pockets).
 
-    The clearance test is the one `sim.planning.NavGrid` makes, so a grid built with one of these radii has
-    every free cell reachable."""
-    clearance = ndimage.distance_transform_edt(~obstacles) * GRID_RESOLUTION
+    `clearance` is metres to the nearest obstacle (`_Clearance`); the test is the one `sim.planning.NavGrid`
+    makes, so a grid built with one of these radii has every free cell reachable."""
     for radius in (PASSAGE_RADIUS, *ROBOT_RADII):
         _, n = ndimage.label(clearance > radius)
         if n != 1:
@@ -335,7 +368,7 @@ def _place_furniture(rng: np.random.Generator, cfg: SceneConfig, bounds: Rect, r
         half = d.width / 2 + 0.25
         keep_out.append(Rect(cx - half, cy - 1.0, cx + half, cy + 1.0) if d.axis == "x"
                         else Rect(cx - 1.0, cy - half, cx + 1.0, cy + half))
-    obstacles = rasterize(walls, bounds)
+    clearance = _Clearance(rasterize(walls, bounds), bounds)
     probes = []
     for d in doors:  # a cell on each side of every doorway must stay connected
         cx, cy = d.center
@@ -351,14 +384,13 @@ def _place_furniture(rng: np.random.Generator, cfg: SceneConfig, bounds: Rect, r
             if rng.random() >= min(1.0, prob * cfg.furniture_density):
                 continue
             for _ in range(int(rng.integers(1, max_count + 1))):
-                inst = _try_place(rng, category, room, inner, keep_out, placed, obstacles, probes, bounds, counters)
+                inst = _try_place(rng, category, room, inner, keep_out, placed, clearance, probes, counters)
                 if inst is not None:
                     placed.append(inst)
-                    obstacles |= rasterize([inst.footprint], bounds)
     return placed
 
 
-def _try_place(rng, category, room, inner, keep_out, placed, obstacles, probes, bounds, counters):
+def _try_place(rng, category, room, inner, keep_out, placed, clearance, probes, counters):
     scale = float(rng.uniform(0.82, 1.22))
     hx, hy = (v * scale for v in FOOTPRINTS[category])
     for _ in range(40):
@@ -379,8 +411,10 @@ def _try_place(rng, category, room, inner, keep_out, placed, obstacles, probes, 
             continue
         if any(fp.overlaps(k) for k in keep_out) or any(fp.overlaps(p.footprint, 0.12) for p in placed):
             continue
-        if not _connected(obstacles | rasterize([fp], bounds), probes):
+        trial = clearance.with_footprint(fp)
+        if not _connected(trial, probes):
             continue
+        clearance.metres = trial
         color = str(rng.choice(CATEGORY_COLORS[category]))
         index = counters.get(category, 0)
         counters[category] = index + 1

@@ -66,8 +66,10 @@ class NavGrid:
 
     # --- coordinates ---------------------------------------------------------------------------------------
     def cell(self, x: float, y: float) -> tuple[int, int]:
-        c = int(np.clip((x - self.bounds.x0) / self.res, 0, self.shape[1] - 1))
-        r = int(np.clip((y - self.bounds.y0) / self.res, 0, self.shape[0] - 1))
+        """The (row, col) of the cell holding (x, y), clamped to the grid (scalar arithmetic: np.clip of one value
+        costs a microsecond, and facts and paths ask for cells every step)."""
+        c = int(min(max((x - self.bounds.x0) / self.res, 0.0), self.shape[1] - 1))
+        r = int(min(max((y - self.bounds.y0) / self.res, 0.0), self.shape[0] - 1))
         return r, c
 
     def point(self, r: int, c: int) -> tuple[float, float]:

@@ -48,6 +48,10 @@ class Scene:
     world: World
     _fields: dict = field(default_factory=dict)
     _search_map: SearchMap | None = None
+    # per-step facts that depend on the layout alone, worked out once per scene
+    _room_exits: dict[str, int] = field(default_factory=dict)
+    _doorways: list[tuple[float, float, float, float]] | None = None
+    _open_exits: dict[tuple[str, ...], tuple[str, ...]] = field(default_factory=dict)
 
     @classmethod
     def build(cls, seed: int, scene: SceneConfig | None = None, rollout: RolloutConfig | None = None) -> Scene:
@@ -77,16 +81,31 @@ class Scene:
         return self._search_map
 
     def room_exits(self, room_id: str) -> int:
-        return len(self.layout.doors_of(room_id))
+        if room_id not in self._room_exits:
+            self._room_exits[room_id] = len(self.layout.doors_of(room_id))
+        return self._room_exits[room_id]
 
     def in_doorway(self, x: float, y: float) -> bool:
-        for d in self.layout.doors:
-            r = d.rect
-            grow_x = DOORWAY_DEPTH if d.axis == "y" else 0.0
-            grow_y = DOORWAY_DEPTH if d.axis == "x" else 0.0
-            if r.x0 - grow_x <= x <= r.x1 + grow_x and r.y0 - grow_y <= y <= r.y1 + grow_y:
-                return True
-        return False
+        if self._doorways is None:  # each doorway grown DOORWAY_DEPTH either side of its wall, once per scene
+            self._doorways = []
+            for d in self.layout.doors:
+                r = d.rect
+                grow_x = DOORWAY_DEPTH if d.axis == "y" else 0.0
+                grow_y = DOORWAY_DEPTH if d.axis == "x" else 0.0
+                self._doorways.append((r.x0 - grow_x, r.x1 + grow_x, r.y0 - grow_y, r.y1 + grow_y))
+        return any(x0 <= x <= x1 and y0 <= y <= y1 for x0, x1, y0, y1 in self._doorways)
+
+    def open_exits(self, visited: tuple[str, ...]) -> tuple[str, ...]:
+        """Doorways of the `visited` rooms into rooms not visited yet ("from>to"), in a stable order."""
+        if visited not in self._open_exits:
+            out = []
+            for room_id in visited:
+                for door in self.layout.doors_of(room_id):
+                    other = door.rooms[1] if door.rooms[0] == room_id else door.rooms[0]
+                    if other not in visited:
+                        out.append(f"{room_id}>{other}")
+            self._open_exits[visited] = tuple(sorted(set(out)))
+        return self._open_exits[visited]
 
     def close(self) -> None:
         self.world.close()
@@ -137,19 +156,22 @@ def track_expert_poses(spec: EpisodeSpec, cfg: RolloutConfig, limits: NMPCConfig
     ticks = max(1, round(cfg.step_dt / limits.dt))
     dt = cfg.step_dt / ticks
 
+    xs, ys = route[:, 0], route[:, 1]
+
     def at(arc: float) -> tuple[float, float]:
-        return float(np.interp(arc, s_route, route[:, 0])), float(np.interp(arc, s_route, route[:, 1]))
+        return float(np.interp(arc, s_route, xs)), float(np.interp(arc, s_route, ys))
 
     pose, v, w, s = spec.start, 0.0, 0.0, 0.0
     poses = [pose]
-    for k in range(1, len(target)):
+    steps = target.tolist()  # (x, y, yaw, arc) per step as floats: a numpy scalar read costs more than the math
+    for (x0, y0, _, arc0), (x1, y1, _, arc1) in zip(steps[:-1], steps[1:], strict=True):
+        v_target = (arc1 - arc0) / cfg.step_dt
         for j in range(ticks):
             f = j / ticks  # the target moves linearly between its per-step positions
-            tx, ty = (1 - f) * target[k - 1, :2] + f * target[k, :2]
-            s_target = spec.follow_offset + (1 - f) * target[k - 1, 3] + f * target[k, 3]
-            v_target = (target[k, 3] - target[k - 1, 3]) / cfg.step_dt
+            tx, ty = (1 - f) * x0 + f * x1, (1 - f) * y0 + f * y1
+            s_target = spec.follow_offset + (1 - f) * arc0 + f * arc1
             near = np.flatnonzero(np.abs(s_route - s) < 1.0)
-            s = max(s, float(s_route[near[np.argmin(np.hypot(route[near, 0] - pose.x, route[near, 1] - pose.y))]]))
+            s = max(s, float(s_route[near[np.argmin(np.hypot(xs[near] - pose.x, ys[near] - pose.y))]]))
             gap = s_target - FOLLOW_GAP - s
             too_close = math.hypot(tx - pose.x, ty - pose.y) < MIN_FOLLOW_DISTANCE + 0.1
             wanted_v = 0.0 if too_close else min(max(float(v_target + FOLLOW_GAIN * gap), 0.0), limits.v_max)
@@ -185,17 +207,6 @@ def place_people(world: World, spec: EpisodeSpec, k: int) -> None:
     for person in spec.people:
         x, y, yaw = person.path[min(k, len(person.path) - 1), :3]
         world.set_person(person.slot, float(x), float(y), float(yaw))
-
-
-def _exits(layout: Layout, visited: list[str]) -> tuple[str, ...]:
-    """Doorways of visited rooms into rooms not visited yet ("from>to"), in a stable order."""
-    out = []
-    for room_id in visited:
-        for door in layout.doors_of(room_id):
-            other = door.rooms[1] if door.rooms[0] == room_id else door.rooms[0]
-            if other not in visited:
-                out.append(f"{room_id}>{other}")
-    return tuple(sorted(set(out)))
 
 
 def explorer_for(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig) -> Explorer:
@@ -268,10 +279,11 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
                     fallback = True
                     leg = plan_goal_poses(scene, pose, spec.goal.instance_ids, cfg)[1:]
                 poses += leg
-        facts = StepFacts(room_id, room.room_type if room else "outside", tuple(visited),
+        rooms_visited = tuple(visited)
+        facts = StepFacts(room_id, room.room_type if room else "outside", rooms_visited,
                           scene.room_exits(room_id), scene.in_doorway(pose.x, pose.y), visible, goal_visible,
                           round(float(goal_distance), 4), round(float(distractor), 4), search.rooms_ruled_out,
-                          search.next_room, search.reason, tuple(taken), _exits(scene.layout, visited))
+                          search.next_room, search.reason, tuple(taken), scene.open_exits(rooms_visited))
         frames.append((rgb, depth, facts))
         k += 1
     finished = len(poses) <= limit

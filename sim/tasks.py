@@ -191,22 +191,31 @@ def _walk_path(rng: np.random.Generator, grid: NavGrid, waypoints: Waypoints, st
 
 def _timed(rng: np.random.Generator, route: np.ndarray, dt: float, steps: int | None = None,
            speed: tuple[float, float] = (0.35, 0.9)) -> np.ndarray:
-    """Positions along `route` every dt seconds at a speed that changes at random every couple of seconds."""
+    """Positions along `route` every dt seconds at a speed that changes at random every couple of seconds.
+
+    The arc positions come first, one random draw at a time; the points and headings along the route are then
+    looked up for all of them at once (np.interp gives each the value it gives it alone)."""
     fine = resample(route, 0.02)
     s = arc_lengths(fine)
-    out, pos, v = [], 0.0, float(rng.uniform(*speed))
+    end = s[-1]
+    arcs, pos, v = [], 0.0, float(rng.uniform(*speed))
     while True:
         if rng.random() < dt / 2.0:
             v = float(rng.uniform(*speed))
-        x, y = np.interp(pos, s, fine[:, 0]), np.interp(pos, s, fine[:, 1])
-        ahead = min(pos + 0.3, s[-1])
-        hx, hy = np.interp(ahead, s, fine[:, 0]) - x, np.interp(ahead, s, fine[:, 1]) - y
-        yaw = math.atan2(hy, hx) if math.hypot(hx, hy) > 1e-6 else (out[-1][2] if out else 0.0)
-        out.append((x, y, yaw, pos))
-        if (steps is None and pos >= s[-1]) or (steps is not None and len(out) >= steps):
+        arcs.append(pos)
+        if (steps is None and pos >= end) or (steps is not None and len(arcs) >= steps):
             break
-        pos = min(pos + v * dt, s[-1])
-    return np.array(out)
+        pos = min(pos + v * dt, end)
+    at = np.array(arcs, dtype=float)
+    ahead = np.minimum(at + 0.3, end)
+    x, y = np.interp(at, s, fine[:, 0]), np.interp(at, s, fine[:, 1])
+    hx, hy = np.interp(ahead, s, fine[:, 0]) - x, np.interp(ahead, s, fine[:, 1]) - y
+    yaws, yaw = [], 0.0
+    for dx, dy in zip(hx.tolist(), hy.tolist(), strict=True):  # standing still keeps the last heading
+        if math.hypot(dx, dy) > 1e-6:
+            yaw = math.atan2(dy, dx)
+        yaws.append(yaw)
+    return np.stack([x, y, np.array(yaws), at], axis=1)
 
 
 def _loop_walk(rng, grid, reachable, waypoints: Waypoints, steps: int, dt: float) -> np.ndarray:

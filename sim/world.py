@@ -79,7 +79,8 @@ class World:
         self._frame_in_buffer = False  # does the framebuffer still hold the depth of the frame last rendered?
         self._rgb_geoms = self._view.option.geomgroup[self.model.geom_group] != 0  # what an RGB pass may draw
         self._in_view = np.ones(self.model.ngeom, dtype=bool)  # the frustum test of the last render
-        self._centers = np.array([[i.x, i.y] for i in layout.instances] + [[0.0, 0.0]] * PERSON_SLOTS)
+        # per label, the (x, y) its bearing and distance are measured to, as floats: `visible_in` runs every step
+        self._centers = [(float(i.x), float(i.y)) for i in layout.instances] + [(0.0, 0.0)] * PERSON_SLOTS
         self._as_built = (self.model.geom_rgba.copy(), list(self.labels))
         self.park_everyone()
 
@@ -134,7 +135,7 @@ class World:
     def set_person(self, slot: int, x: float, y: float, yaw: float) -> None:
         self.data.mocap_pos[self._person_mocap[slot]] = (x, y, 0.0)
         self.data.mocap_quat[self._person_mocap[slot]] = _yaw_quat(yaw)
-        self._centers[len(self.layout.instances) + slot] = (x, y)
+        self._centers[len(self.layout.instances) + slot] = (float(x), float(y))
 
     def park_person(self, slot: int) -> None:
         self.data.mocap_pos[self._person_mocap[slot]] = (0.0, 0.0, PARKED_Z)
@@ -286,10 +287,11 @@ class World:
             if frac < min_fraction:
                 continue
             iid, category, color, room_id = self.labels[k]
-            dx, dy = self._centers[k] - (pose.x, pose.y)
+            cx, cy = self._centers[k]
+            dx, dy = cx - pose.x, cy - pose.y
             bearing = math.degrees(wrap(math.atan2(dy, dx) - pose.yaw))
             out.append(VisibleInstance(iid, category, color, room_id, round(bearing, 1),
-                                       round(float(math.hypot(dx, dy)), 3), round(frac, 5)))
+                                       round(math.hypot(dx, dy), 3), round(frac, 5)))
         return tuple(sorted(out, key=lambda v: (v.distance, v.instance_id)))
 
 
