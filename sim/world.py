@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import atexit
 import math
+from collections.abc import Mapping
 
 import mujoco
 import numpy as np
@@ -279,9 +280,11 @@ class World:
         """Instances and people covering at least `min_fraction` of the frame, nearest first."""
         return self.visible_in(pose, self.pixel_fractions(labels), min_fraction)
 
-    def visible_in(self, pose: Pose, fractions: dict[int, float],
-                   min_fraction: float = MIN_VISIBLE_FRACTION) -> tuple[VisibleInstance, ...]:
-        """`visible` from the label shares `pixel_fractions` gave, for a caller that needs them too."""
+    def visible_in(self, pose: Pose, fractions: dict[int, float], min_fraction: float = MIN_VISIBLE_FRACTION,
+                   outfits: Mapping[str, str] | None = None) -> tuple[VisibleInstance, ...]:
+        """`visible` from the label shares `pixel_fractions` gave, for a caller that needs them too; `outfits`
+        (instance id -> words) says how the people in view are dressed."""
+        outfits = outfits or {}
         out = []
         for k, frac in fractions.items():
             if frac < min_fraction:
@@ -291,7 +294,7 @@ class World:
             dx, dy = cx - pose.x, cy - pose.y
             bearing = math.degrees(wrap(math.atan2(dy, dx) - pose.yaw))
             out.append(VisibleInstance(iid, category, color, room_id, round(bearing, 1),
-                                       round(math.hypot(dx, dy), 3), round(frac, 5)))
+                                       round(math.hypot(dx, dy), 3), round(frac, 5), outfits.get(iid, "")))
         return tuple(sorted(out, key=lambda v: (v.distance, v.instance_id)))
 
 
