@@ -166,11 +166,13 @@ class NavGrid:
         """For each point in `a` ((N, 2) world), True when the straight line to `b` crosses no blocker cell."""
         b_arr = np.asarray(b, dtype=float)
         steps = int(np.ceil(np.max(np.linalg.norm(a - b_arr, axis=1), initial=0.0) / (self.res / 2))) + 1
-        t = np.linspace(0.0, 1.0, steps)[None, :, None]
-        pts = a[:, None, :] * (1 - t) + b_arr[None, None, :] * t
-        cols = np.clip(((pts[..., 0] - self.bounds.x0) / self.res).astype(int), 0, self.shape[1] - 1)
-        rows = np.clip(((pts[..., 1] - self.bounds.y0) / self.res).astype(int), 0, self.shape[0] - 1)
-        return ~blockers[rows, cols].any(axis=1)
+        t = np.linspace(0.0, 1.0, steps)[None, :]
+        # x and y of the samples apart ((N, steps) each), as flat cell indices: the same points, less memory traffic
+        xs = a[:, :1] * (1 - t) + b_arr[0] * t
+        ys = a[:, 1:] * (1 - t) + b_arr[1] * t
+        cols = np.clip(((xs - self.bounds.x0) / self.res).astype(int), 0, self.shape[1] - 1)
+        rows = np.clip(((ys - self.bounds.y0) / self.res).astype(int), 0, self.shape[0] - 1)
+        return ~blockers.ravel().take(rows * self.shape[1] + cols).any(axis=1)
 
     def view_points(self, instance_id: str, reachable: np.ndarray | None = None) -> np.ndarray:
         """(N, 2) free cells within VIEW_RADIUS of the instance's footprint that see its centre."""
