@@ -4,9 +4,12 @@
    rollouts visit, so the frames have the same content as a dataset's): RGB only; RGB + the cheap visibility pass
    the rollouts use (`sim.visibility`, default `occlusion`), reduced to pixel fractions as a rollout's
    `World.sense` does; RGB + full-resolution segmentation, the same way. The three take turns, 20 frames at a time.
-2. Expert-rollout steps/s: `sim.rollout.rollout_episodes` for --episodes episodes of every task (16: a unit of the
-   full recipe), timed end to end (scene build, episode specs, planning, rendering, visibility, facts); the four
-   calls share one scene build, as a build's units of one apartment do in one worker.
+2. Expert-rollout steps/s: `sim.rollout.rollout_episodes` for --episodes episodes of every task, timed end to end
+   (scene build, episode specs, planning, rendering, visibility, facts); the four calls share one scene build, as a
+   build's units of one apartment do in one worker. The default, 34 of each task, is an apartment's worth: the full
+   recipe runs 135 episodes in each apartment, as 8-9 units of 16 one after another on the scene they keep, so the
+   scene build and the people's waypoint fields are shared by that many (16, one unit per task, shares them among
+   64 and measures about 0.06 lower).
 3. Beside the rollouts, episode by episode (`FrameReplay`): each finished episode's own frames rendered again, RGB
    only, in a scene of its own (the robot's poses, the people where they stood: the frames a dataset stores, each
    checked to be the same bytes), and as many frames along the expert camera poses of 1 without people.
@@ -17,7 +20,7 @@ are per CPU-second of this process. Prints a table, then as its last line a JSON
 / raw RGB of its own frames (target >= 0.65: everything a rollout does beyond its RGB frame costs under about half a
 frame), the same against the camera-pose frames, plus machine info.
 
-    python bench/sim_throughput.py [--frames 400] [--episodes 16] [--resolution 224] [--seed 0]
+    python bench/sim_throughput.py [--frames 400] [--episodes 34] [--resolution 224] [--seed 0]
                                    [--explore-share 0] [--visibility occlusion]
 """
 
@@ -69,8 +72,9 @@ def parse_args(argv: list[str] | None = None) -> argparse.Namespace:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0], epilog=__doc__.split("\n\n", 1)[1],
                                 formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--frames", type=_positive, default=400, help="frames per raw render measurement (default 400)")
-    p.add_argument("--episodes", type=_positive, default=16,
-                   help="expert episodes per task, one rollout_episodes call each (default 16: a full-recipe unit)")
+    p.add_argument("--episodes", type=_positive, default=34,
+                   help="expert episodes per task, one rollout_episodes call each, all on one scene build (default "
+                        "34: the 135 episodes a full-recipe apartment runs)")
     p.add_argument("--resolution", type=int, default=224, help="square frame size in pixels (default 224)")
     p.add_argument("--seed", type=int, default=0, help="apartment seed; episodes use it too (default 0)")
     p.add_argument("--camera", default="habitat", help="camera preset (default habitat)")

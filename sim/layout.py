@@ -305,11 +305,12 @@ def rasterize(rects: list[Rect], bounds: Rect, resolution: float = GRID_RESOLUTI
 
 
 def _cell_span(r: Rect, bounds: Rect, resolution: float, shape: tuple[int, int]) -> tuple[int, int, int, int]:
-    """(first row, end row, first col, end col) of the cells whose centres lie inside `r`, clipped to the grid."""
+    """(first row, end row, first col, end col) of the cells whose centres lie inside `r`, clipped to the grid (a
+    rect wholly off the grid spans nothing: a negative end would slice from the far side)."""
     c0 = max(0, int(np.ceil((r.x0 - bounds.x0) / resolution - 0.5)))
-    c1 = min(shape[1], int(np.floor((r.x1 - bounds.x0) / resolution - 0.5)) + 1)
+    c1 = max(0, min(shape[1], int(np.floor((r.x1 - bounds.x0) / resolution - 0.5)) + 1))
     r0 = max(0, int(np.ceil((r.y0 - bounds.y0) / resolution - 0.5)))
-    r1 = min(shape[0], int(np.floor((r.y1 - bounds.y0) / resolution - 0.5)) + 1)
+    r1 = max(0, min(shape[0], int(np.floor((r.y1 - bounds.y0) / resolution - 0.5)) + 1))
     return r0, r1, c0, c1
 
 

@@ -17,6 +17,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
+from sim.geometry import to_robot_frame, trajectory_labels
 from sim.layout import WALL_HEIGHT
 from sim.mjcf import CAMERA_PRESETS, vertical_fov
 from sim.planning import VIEW_RADIUS
@@ -188,6 +189,21 @@ def test_trajectory_labels_are_later_poses_in_the_robot_frame(rolled) -> None:
                 lx, ly, _ = ep.steps[t].trajectory[0]
                 if math.hypot(lx, ly) > 0.05:
                     assert lx > 0 and abs(ly) <= math.tan(CFG.turn_step) * lx + 1e-3, (ep.episode_id, t, lx, ly)
+
+
+def test_trajectory_labels_of_all_steps_at_once_are_each_steps_own_robot_frame_bit_for_bit() -> None:
+    """`trajectory_labels` works every step out in one go; each label must be the floats `to_robot_frame` gives
+    that step alone (labels are stored, so a last-bit change is a different dataset)."""
+    rng = np.random.default_rng(3)
+    for n, horizon in ((1, 8), (2, 1), (57, 8), (200, 12)):
+        poses = [Pose(*(round(float(v), 4) for v in row)) for row in rng.uniform(-15, 15, (n, 3))]
+        arr = np.array([p.as_tuple() for p in poses])
+        labels = trajectory_labels(poses, horizon)
+        assert len(labels) == n
+        for t, (pose, label) in enumerate(zip(poses, labels, strict=True)):
+            alone = to_robot_frame(pose, arr[np.minimum(np.arange(t + 1, t + 1 + horizon), n - 1)])
+            assert label.dtype == alone.dtype and label.shape == (horizon, 3)
+            assert label.tobytes() == alone.tobytes(), (n, t)
 
 
 def test_expert_poses_stay_in_free_space_and_facts_name_the_room(rolled) -> None:

@@ -85,6 +85,33 @@ def _room_mask(grid: NavGrid, rect) -> np.ndarray:
     return (ys[:, None] > rect.y0) & (ys[:, None] < rect.y1) & (xs[None, :] > rect.x0) & (xs[None, :] < rect.x1)
 
 
+def test_clearance_measured_around_a_footprint_agrees_with_a_full_distance_transform(scenes) -> None:
+    """Placing furniture re-measures clearance only in a window around the footprint it tries; every cell must
+    read as a distance transform of the whole grid reads it: the same metres where those are within the reach
+    of the radii tested, beyond that reach on both sides otherwise."""
+    from scipy import ndimage
+
+    from sim.layout import GRID_RESOLUTION, Rect, _Clearance, rasterize
+
+    rng = np.random.default_rng(5)
+    for seed in list(scenes)[:8]:
+        layout = scenes[seed].layout
+        bounds = layout.bounds
+        obstacles = rasterize(layout.walls, bounds)
+        clearance = _Clearance(obstacles, bounds)
+        for _ in range(12):
+            x, y = rng.uniform(bounds.x0 - 0.5, bounds.x1 + 0.5), rng.uniform(bounds.y0 - 0.5, bounds.y1 + 0.5)
+            hx, hy = rng.uniform(0.02, 1.2, 2)
+            fp = Rect(x - hx, y - hy, x + hx, y + hy)  # some past the grid's edge, some thinner than a cell
+            windowed = clearance.with_footprint(fp)
+            obstacles = obstacles | rasterize([fp], bounds)
+            full = ndimage.distance_transform_edt(~obstacles) * GRID_RESOLUTION
+            near = full <= _Clearance.REACH
+            assert np.array_equal(windowed[near], full[near]), seed
+            assert (windowed[~near] > _Clearance.REACH).all(), seed
+            clearance.metres = windowed  # placed: the next footprint is measured against it
+
+
 # --- room counts and types ---------------------------------------------------------------------------------
 
 def test_default_room_counts_within_3_to_8_and_varied(scenes) -> None:
