@@ -9,7 +9,7 @@
    build's units of one apartment do in one worker. The default, 34 of each task, is an apartment's worth: the full
    recipe runs 135 episodes in each apartment, as 8-9 units of 16 one after another on the scene they keep, so the
    scene build and the people's waypoint fields are shared by that many (16, one unit per task, shares them among
-   64 and measures about 0.06 lower).
+   64 and measures about 0.04 lower).
 3. Beside the rollouts, episode by episode (`FrameReplay`): each finished episode's own frames rendered again, RGB
    only, in a scene of its own (the robot's poses, the people where they stood: the frames a dataset stores, each
    checked to be the same bytes), and as many frames along the expert camera poses of 1 without people.
