@@ -10,6 +10,7 @@ import math
 import zlib
 from collections.abc import Iterator
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 import numpy as np
 
@@ -22,7 +23,7 @@ from sim.metrics import MAX_VIEW_FRACTION
 from sim.mjcf import CAMERA_PRESETS
 from sim.nmpc import NMPCConfig, unicycle_step
 from sim.planning import Field, NavGrid, Waypoints, arc_lengths, drive_poses, turn_towards
-from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepFacts
+from sim.records import TASK_SPLITS, TASKS, Episode, GoalSpec, Pose, Step, StepFacts, VisibleInstance
 from sim.tasks import FOLLOW_GAP, WALK_WAYPOINTS, EpisodeSpec, EpisodeUnavailable, goal_instances, make_spec
 from sim.world import World
 
@@ -216,7 +217,18 @@ def explorer_for(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig) -> Explore
                     math.ceil((360.0 - hfov) / cfg.turn_step_deg), rng)
 
 
-def _with_facts(scene: Scene, spec: EpisodeSpec, poses: list[Pose], sensed: list[tuple]) -> list[tuple]:
+class _Sensed(NamedTuple):
+    """What a step's frame showed, kept until its facts are worked out."""
+
+    rgb: np.ndarray
+    depth: np.ndarray | None
+    visible: tuple[VisibleInstance, ...]
+    goal_visible: bool
+    search: SearchFacts  # what the exploring expert knew at this step
+
+
+def _with_facts(scene: Scene, spec: EpisodeSpec, poses: list[Pose], sensed: list[_Sensed]
+                ) -> list[tuple[np.ndarray, np.ndarray | None, StepFacts]]:
     """(rgb, depth, facts) of each sensed step: where the robot is, what it has been through, how far the goal."""
     tracking = spec.task == "track"
     metric = None if tracking else scene.goal_field(spec.goal.instance_ids)
@@ -277,7 +289,7 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
     poses = list(planned) if planned is not None else expert_poses(scene, spec, cfg)
     limit = cfg.max_track_steps if tracking else cfg.max_steps
     goal_ids = set(spec.goal.instance_ids)
-    sensed = []  # per step: (rgb, depth, visible, goal_visible, what the exploring expert knew)
+    sensed: list[_Sensed] = []
     search = SearchFacts()
     goal_seen_at, fallback = None, False
     outfits = {f"person_{p.slot}": f"a {p.shirt} top and {p.pants} trousers" for p in spec.people}
@@ -304,7 +316,7 @@ def run_expert(scene: Scene, spec: EpisodeSpec, cfg: RolloutConfig, split: str =
                     fallback = True
                     leg = plan_goal_poses(scene, pose, spec.goal.instance_ids, cfg)[1:]
                 poses += leg
-        sensed.append((rgb, depth, visible, goal_visible, search))
+        sensed.append(_Sensed(rgb, depth, visible, goal_visible, search))
         k += 1
     frames = _with_facts(scene, spec, poses, sensed)
     finished = len(poses) <= limit
