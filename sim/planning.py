@@ -223,6 +223,7 @@ class Waypoints:
         self.grid = grid
         self.cells = cells[np.sort(rng.choice(len(cells), size=min(count, len(cells)), replace=False))]
         self._fields: dict[int, Field] = {}
+        self._legs: dict[tuple[int, float, float], np.ndarray] = {}
 
     def __len__(self) -> int:
         return len(self.cells)
@@ -235,6 +236,20 @@ class Waypoints:
         if k not in self._fields:
             self._fields[k] = self.grid.field(self.cells[k:k + 1], expert=True)
         return self._fields[k]
+
+    def leg(self, k: int, x: float, y: float) -> np.ndarray:
+        """The smoothed shortest path from (x, y) to waypoint `k` (read-only; empty or one point if there is none).
+
+        Kept per start and waypoint: people's routes run from waypoint to waypoint, and about a third of the legs
+        an apartment's tracking episodes try are ones tried before."""
+        key = (k, x, y)
+        if key not in self._legs:
+            leg = self.grid.path(self.field(k), x, y)
+            if len(leg) >= 2:
+                leg = smooth_path(self.grid, leg)
+            leg.flags.writeable = False
+            self._legs[key] = leg
+        return self._legs[key]
 
 
 def smooth_path(grid: NavGrid, points: np.ndarray, window: int = 9) -> np.ndarray:

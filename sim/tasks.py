@@ -19,7 +19,7 @@ from sim.catalog import (
 )
 from sim.layout import Instance, Layout
 from sim.mjcf import PERSON_SLOTS
-from sim.planning import Field, NavGrid, Waypoints, arc_lengths, resample, smooth_path
+from sim.planning import Field, NavGrid, Waypoints, arc_lengths, resample
 from sim.records import TASK_SPLITS, TASKS, GoalSpec, Pose
 
 OVON_SEEN = ("chair", "bed", "sofa", "toilet", "tv_monitor", "plant", "table", "refrigerator", "sink", "bookshelf")
@@ -175,10 +175,9 @@ def _walk_path(rng: np.random.Generator, grid: NavGrid, waypoints: Waypoints, st
             goal = waypoints.point(k)
             if math.hypot(goal[0] - here[0], goal[1] - here[1]) < 3.0:
                 continue
-            leg = grid.path(waypoints.field(k), float(here[0]), float(here[1]))
+            leg = waypoints.leg(k, float(here[0]), float(here[1]))
             if len(leg) < 2:
                 continue
-            leg = smooth_path(grid, leg)
             if len(route) > 1 and arriving is None:
                 arriving = _heading(route, True)
             if len(route) == 1 or float(arriving @ _heading(leg, False)) > -0.2:
