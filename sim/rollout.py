@@ -6,6 +6,7 @@
 from __future__ import annotations
 
 import atexit
+import functools
 import math
 import zlib
 from collections.abc import Iterator
@@ -50,7 +51,6 @@ class Scene:
     _search_map: SearchMap | None = None
     # per-step facts that depend on the layout alone, worked out once per scene
     _room_exits: dict[str, int] = field(default_factory=dict)
-    _doorways: list[tuple[float, float, float, float]] | None = None
     _open_exits: dict[tuple[str, ...], tuple[str, ...]] = field(default_factory=dict)
 
     @classmethod
@@ -85,14 +85,18 @@ class Scene:
             self._room_exits[room_id] = len(self.layout.doors_of(room_id))
         return self._room_exits[room_id]
 
+    @functools.cached_property
+    def _doorways(self) -> list[tuple[float, float, float, float]]:
+        """(x0, x1, y0, y1) of each doorway grown DOORWAY_DEPTH either side of its wall."""
+        out = []
+        for d in self.layout.doors:
+            r = d.rect
+            grow_x = DOORWAY_DEPTH if d.axis == "y" else 0.0
+            grow_y = DOORWAY_DEPTH if d.axis == "x" else 0.0
+            out.append((r.x0 - grow_x, r.x1 + grow_x, r.y0 - grow_y, r.y1 + grow_y))
+        return out
+
     def in_doorway(self, x: float, y: float) -> bool:
-        if self._doorways is None:  # each doorway grown DOORWAY_DEPTH either side of its wall, once per scene
-            self._doorways = []
-            for d in self.layout.doors:
-                r = d.rect
-                grow_x = DOORWAY_DEPTH if d.axis == "y" else 0.0
-                grow_y = DOORWAY_DEPTH if d.axis == "x" else 0.0
-                self._doorways.append((r.x0 - grow_x, r.x1 + grow_x, r.y0 - grow_y, r.y1 + grow_y))
         return any(x0 <= x <= x1 and y0 <= y <= y1 for x0, x1, y0, y1 in self._doorways)
 
     def open_exits(self, visited: tuple[str, ...]) -> tuple[str, ...]:
