@@ -132,11 +132,15 @@ def test_a_second_run_on_the_same_out_exits_at_once_naming_the_holder(tmp_path: 
         while not (out / ".navdata/lock").exists() or not (out / ".navdata/lock").read_text().strip():
             assert first.poll() is None and time.monotonic() < deadline, first.communicate()
             time.sleep(0.05)
+        # the holder is paused while it holds the lock: a tiny build can otherwise finish before a second
+        # interpreter has started on a loaded machine, and the second run would then rightly go ahead
+        os.kill(first.pid, signal.SIGSTOP)
         started = time.monotonic()
         code, _, stderr = _run("build", str(recipe), "--out", str(out), "--overwrite", "--quiet")
         assert code == 2 and time.monotonic() - started < 30
         assert f"another navdata run holds {out} (pid {first.pid})" in _one_line(stderr)
     finally:
+        os.kill(first.pid, signal.SIGCONT)
         stdout, stderr = first.communicate(timeout=300)
     assert first.returncode == 0, stderr
     verify(out, deep=True)
